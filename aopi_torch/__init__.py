@@ -1,0 +1,7 @@
+"""aopi-torch: A-OPI and F3MRP — policies learned from demonstration, refined by corrective advice."""
+
+from __future__ import annotations
+
+__version__ = "0.1.0"
+
+__all__ = ["__version__"]

@@ -1,0 +1,47 @@
+"""The `aopi` command line. Each sub-command lives in its own module with ``add_parser(subparsers)``
+that registers it and sets ``func`` (called with the parsed ``argparse.Namespace``, returns an exit code).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+__all__ = ["main", "build_parser"]
+
+# module name (under aopi_torch.cli) for each sub-command, in --help order
+_COMMANDS = ["reproduce", "train", "evaluate", "fit_demo"]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from .. import __version__
+
+    parser = argparse.ArgumentParser(
+        prog="aopi",
+        description="A-OPI / F3MRP: refine a demonstrated policy with corrective advice.",
+    )
+    parser.add_argument("--version", action="version", version=f"aopi-torch {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in _COMMANDS:
+        try:
+            module = importlib.import_module(f"{__name__}.{name}")
+        except ModuleNotFoundError as err:  # a sub-command not built yet
+            if err.name != f"{__name__}.{name}":
+                raise
+            continue
+        module.add_parser(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    return int(args.func(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,48 @@
+"""Observation features of the positioning task (section 3.1.1 of the source).
+
+The observation is 3-D, computed from a pose (x, y, θ) and a goal (x_g, y_g, θ_g):
+
+0. squared Euclidean distance to the target position, ``(x_g - x)² + (y_g - y)²`` [m²];
+1. angle between the direction to the target position and the current heading,
+   ``wrap(atan2(y_g - y, x_g - x) - θ)`` [rad], positive when the target lies to the left;
+2. angle between the current and the target heading, ``wrap(θ_g - θ)`` [rad].
+
+Angles are wrapped to (-π, π].
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+__all__ = ["wrap_angle", "positioning_features", "OBS_DIM", "ACT_DIM"]
+
+OBS_DIM = 3
+ACT_DIM = 2
+
+
+def wrap_angle(angle: torch.Tensor) -> torch.Tensor:
+    """Wrap angles to (-π, π].
+
+    >>> wrap_angle(torch.tensor([math.pi, -math.pi, 3 * math.pi / 2])).tolist()  # doctest: +ELLIPSIS
+    [3.14159..., 3.14159..., -1.5707...]
+    """
+    wrapped = torch.remainder(angle + math.pi, 2 * math.pi) - math.pi  # [-π, π)
+    return torch.where(wrapped <= -math.pi, wrapped + 2 * math.pi, wrapped)
+
+
+def positioning_features(pose: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+    """The 3-D positioning observation of ``pose`` relative to ``goal``.
+
+    pose: [..., 3] (x, y, θ); goal: [..., 3] (x_g, y_g, θ_g), broadcastable. Returns [..., 3].
+
+    >>> positioning_features(torch.tensor([0.0, 0.0, 0.0]), torch.tensor([1.0, 1.0, math.pi])).tolist()  # doctest: +ELLIPSIS
+    [2.0, 0.785398..., 3.14159...]
+    """
+    dx = goal[..., 0] - pose[..., 0]
+    dy = goal[..., 1] - pose[..., 1]
+    dist_sq = dx * dx + dy * dy
+    bearing = wrap_angle(torch.atan2(dy, dx) - pose[..., 2])
+    heading = wrap_angle(goal[..., 2] - pose[..., 2])
+    return torch.stack([dist_sq, bearing, heading], dim=-1)
