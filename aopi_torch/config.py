@@ -1,0 +1,109 @@
+"""Configuration of an A-OPI experiment batch: what the trainer runs, saved as JSON beside the results.
+
+The defaults follow section 3.1.2 of the source: 9 demonstrations, one goal per practice run, 60 / 59 / 51
+practice runs for FB / FB-H / M-Demo, FB-H seeded with M-Demo after 23 runs, and success scored on an
+independent test set (100 goals here).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+__all__ = ["Variant", "VARIANTS", "TrainConfig", "DEFAULT_PRACTICE_RUNS"]
+
+Variant = Literal["base", "fb", "fb_h", "m_demo"]
+VARIANTS: tuple[str, ...] = ("base", "fb", "fb_h", "m_demo")
+DEFAULT_PRACTICE_RUNS: dict[str, int] = {"base": 0, "fb": 60, "fb_h": 59, "m_demo": 51}
+
+
+@dataclass
+class TrainConfig:
+    """Everything that defines a batch of experiments (seeds × variants), JSON round-trippable.
+
+    >>> cfg = TrainConfig(seeds=[0, 1], variants=["base", "fb"], practice_runs={"fb": 5})
+    >>> cfg.runs_for("fb"), cfg.runs_for("base"), cfg.num_experiments
+    (5, 0, 4)
+    >>> TrainConfig.from_dict(cfg.to_dict()) == cfg
+    True
+    """
+
+    seeds: list[int] = field(default_factory=lambda: [0, 1, 2, 3, 4])
+    variants: list[str] = field(default_factory=lambda: list(VARIANTS))
+    #: practice runs per variant; missing variants take DEFAULT_PRACTICE_RUNS
+    practice_runs: dict[str, int] = field(default_factory=dict)
+    #: FB-H: practice runs of more demonstration before switching to feedback only
+    fb_h_demo_runs: int = 23
+    num_demos: int = 9
+    goals_per_round: int = 1
+    num_test_goals: int = 100
+    #: evaluate intermediate policies on the test set every k practice runs (and at run 0 and the end)
+    eval_every: int = 10
+    #: stop an experiment early once its test success has not improved for this many evaluations (None: off)
+    plateau_patience: int | None = None
+    regressor: str = "kernel"
+    regressor_kwargs: dict[str, Any] = field(default_factory=dict)
+    teacher: str = "scripted"
+    #: episode time limit in steps (None: the environment's default)
+    max_steps: int | None = None
+
+    def __post_init__(self) -> None:
+        unknown = [v for v in self.variants if v not in VARIANTS]
+        if unknown:
+            raise ValueError(f"unknown variant(s) {unknown}; choose from {list(VARIANTS)}")
+        bad = [v for v in self.practice_runs if v not in VARIANTS]
+        if bad:
+            raise ValueError(f"practice_runs names unknown variant(s) {bad}")
+        if any(int(n) < 0 for n in self.practice_runs.values()):
+            raise ValueError("practice_runs must be >= 0")
+        if not self.seeds:
+            raise ValueError("at least one seed is needed")
+        if len(set(self.seeds)) != len(self.seeds):
+            raise ValueError(f"seeds must be distinct, got {self.seeds}")
+        for name in ("num_demos", "goals_per_round", "num_test_goals", "eval_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.fb_h_demo_runs < 0:
+            raise ValueError("fb_h_demo_runs must be >= 0")
+        if self.plateau_patience is not None and self.plateau_patience < 1:
+            raise ValueError("plateau_patience must be >= 1 or None")
+        if self.practice_runs.get("base", 0) != 0:
+            raise ValueError("base has no practice runs")
+        self.practice_runs = {
+            v: int(self.practice_runs.get(v, DEFAULT_PRACTICE_RUNS[v])) for v in VARIANTS
+        }
+        self.seeds = [int(s) for s in self.seeds]
+        self.variants = list(self.variants)
+
+    def runs_for(self, variant: str) -> int:
+        """Practice runs of ``variant`` (0 for ``base``)."""
+        return self.practice_runs[variant]
+
+    @property
+    def num_experiments(self) -> int:
+        return len(self.seeds) * len(self.variants)
+
+    @property
+    def max_runs(self) -> int:
+        return max((self.runs_for(v) for v in self.variants), default=0)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "TrainConfig":
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ValueError(f"unknown config key(s) {unknown}")
+        return cls(**d)
+
+    def save(self, path: str | Path) -> None:
+        Path(path).write_text(json.dumps(self.to_dict(), indent=2, sort_keys=True) + "\n")
+
+    @classmethod
+    def load(cls, path: str | Path) -> "TrainConfig":
+        return cls.from_dict(json.loads(Path(path).read_text()))
