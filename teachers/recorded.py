@@ -1,0 +1,114 @@
+"""`RecordedTeacher`: replays an advice log (JSONL, `teachers.log`) and recorded demonstrations."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Sequence
+
+import torch
+from tensordict import TensorDict
+
+from aopi_torch.f3mrp import empty_advice, make_advice
+from aopi_torch.operators import POSITIONING, Operator
+
+from .log import execution_fingerprint, read_advice_log
+
+__all__ = ["RecordedTeacher"]
+
+
+class RecordedTeacher:
+    """Replays the advice of a log, run by run, and recorded demonstrations in order.
+
+    advice_log_path: a JSONL advice log (written by any teacher's ``AdviceLog`` or the F3MRP page);
+    demonstrations: a list of rollouts ``[E, B, T]``, or a path the env's demonstration-file loader
+    (``aopi_torch.teachers.demo_files``) reads, or None. Each advice record carries the fingerprint of
+    the execution it was given on; ``advise`` refuses a rollout whose execution does not match.
+
+    >>> import tempfile, os
+    >>> from aopi_torch.teachers import AdviceLog
+    >>> ro = TensorDict({"observation": torch.zeros(1, 1, 4, 3), "action": torch.zeros(1, 1, 4, 2),
+    ...                  "pose": torch.zeros(1, 1, 4, 3), "valid": torch.ones(1, 1, 4, dtype=torch.bool)},
+    ...                 batch_size=[1, 1, 4])
+    >>> path = os.path.join(tempfile.mkdtemp(), "advice.jsonl")
+    >>> AdviceLog(path).write(ro, make_advice(exp=0, goal_idx=0, operator=8, start=1, stop=3), run=0)
+    >>> RecordedTeacher(path).advise(ro, run=0)["stop"].tolist()
+    [3]
+    """
+
+    def __init__(
+        self,
+        advice_log_path: str | Path | None,
+        demonstrations: Sequence[TensorDict] | str | Path | None = None,
+        *,
+        operators: Sequence[Operator] = POSITIONING,
+    ) -> None:
+        self.operators = tuple(operators)
+        self.path = None if advice_log_path is None else Path(advice_log_path)
+        records = [] if self.path is None else list(read_advice_log(self.path))
+        self._by_run: dict[int, list[dict[str, Any]]] = {}
+        for rec in records:
+            self._by_run.setdefault(int(rec["run"]), []).append(rec)
+        if isinstance(demonstrations, (str, Path)):
+            demonstrations = _load_demonstrations(demonstrations)
+        self._demos = list(demonstrations or [])
+        self._next_demo = 0
+
+    @property
+    def runs(self) -> list[int]:
+        """Practice runs that hold advice, sorted."""
+        return sorted(self._by_run)
+
+    def advise(self, rollout: TensorDict, *, run: int) -> TensorDict:
+        """The recorded advice of practice run ``run`` for this rollout ``[E, B, T]`` (``Advice [K]``)."""
+        recs = self._by_run.get(int(run), [])
+        if not recs:
+            return empty_advice()
+        E, B, T = rollout.batch_size
+        for rec in recs:
+            e, b, op, p = int(rec["exp"]), int(rec["goal_idx"]), int(rec["operator"]), int(rec["param"])
+            where = f"{self.path}: run {run}, exp {e}, goal {b}"
+            if not (0 <= e < E and 0 <= b < B):
+                raise ValueError(f"{where}: execution not in this rollout of shape [{E}, {B}, {T}]")
+            if not 0 <= op < len(self.operators):
+                raise ValueError(f"{where}: operator {op} not in the operator set of {len(self.operators)}")
+            operator = self.operators[op]
+            if "operator_name" in rec and rec["operator_name"] != operator.name:
+                raise ValueError(f"{where}: operator {op} is {operator.name!r} here but "
+                                 f"{rec['operator_name']!r} in the log")
+            if "param_name" in rec and rec["param_name"] != operator.param_name(p):
+                raise ValueError(f"{where}: param {p} of {operator.name!r} is {operator.param_name(p)!r} "
+                                 f"here but {rec['param_name']!r} in the log")
+            got = execution_fingerprint(rollout, e, b)
+            if got != rec["fingerprint"]:
+                raise ValueError(f"{where}: execution fingerprint {got} does not match the log's "
+                                 f"{rec['fingerprint']} — advice given on another execution is refused")
+        return make_advice(
+            exp=[r["exp"] for r in recs], goal_idx=[r["goal_idx"] for r in recs],
+            operator=[r["operator"] for r in recs], param=[r["param"] for r in recs],
+            start=[r["start"] for r in recs], stop=[r["stop"] for r in recs],
+        )
+
+    def demonstrate(self, goals: torch.Tensor) -> TensorDict:
+        """The next recorded demonstration; its goals must equal ``goals [E, B, 3]``."""
+        if self._next_demo >= len(self._demos):
+            raise ValueError(f"no recorded demonstration left (had {len(self._demos)})")
+        demo = self._demos[self._next_demo]
+        recorded = demo["goal"][..., 0, :] if demo["goal"].dim() == goals.dim() + 1 else demo["goal"]
+        if recorded.shape != goals.shape or not torch.allclose(recorded.to(goals.dtype), goals, atol=1e-5):
+            raise ValueError(f"recorded demonstration {self._next_demo} was given for other goals "
+                             f"(shape {tuple(recorded.shape)} vs requested {tuple(goals.shape)})")
+        self._next_demo += 1
+        return demo
+
+
+def _load_demonstrations(path: str | Path) -> list[TensorDict]:
+    try:
+        from . import demo_files  # noqa: PLC0415 — written by the env engineer
+    except ImportError as err:
+        raise ValueError(f"cannot load demonstrations from {path}: no teachers.demo_files module") from err
+    for name in ("load_demonstrations", "load_demos", "load"):
+        loader = getattr(demo_files, name, None)
+        if loader is not None:
+            out = loader(path)
+            return list(out) if isinstance(out, (list, tuple)) else [out]
+    raise ValueError(f"cannot load demonstrations from {path}: teachers.demo_files has no loader")
