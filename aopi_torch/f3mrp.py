@@ -12,7 +12,8 @@ An ``Advice`` is a TensorDict ``[K]`` of int64 fields:
 ``[τ_i, τ_{i+1})``; the segment therefore covers ``[τ_start, τ_stop)``, with ``τ_stop = +∞`` when
 ``stop`` equals the trace length (the segment runs to the end of the execution). Prediction step ``t``
 (time ``t_t``, interval ``[t_t, t_{t+1})``) belongs to the segment iff its interval overlaps the
-segment's, ``t_t < τ_stop`` and ``t_{t+1} > τ_start``, and the step is valid. With the rollout's own
+segment's, ``t_t < τ_stop`` and ``t_{t+1} > τ_start`` (compared with a 1 µs tolerance, so float32
+stamps of two clocks that agree on paper agree here), and the step is valid. With the rollout's own
 time stamps (``time_s``, the default position trace) this is exactly steps ``start ≤ t < stop``; for a
 coarser trace (10 Hz against 30 Hz steps) one sample maps to the three steps it spans; for a finer
 trace (60 Hz) every selected sample maps to the step running at that time, so no selection maps to
@@ -50,6 +51,7 @@ __all__ = [
     "corrections",
 ]
 
+_TIME_TOLERANCE_S = 1e-6
 ADVICE_KEYS = ("exp", "goal_idx", "operator", "param", "start", "stop")
 
 
@@ -179,7 +181,8 @@ def segment_mask(
     tau_start = tau.gather(-1, advice["start"][:, None])  # [K, 1]
     tau_stop = tau.gather(-1, advice["stop"].clamp_max(P - 1)[:, None])
     tau_stop = torch.where(advice["stop"][:, None] >= P, torch.full_like(tau_stop, float("inf")), tau_stop)
-    return valid & (t_begin < tau_stop) & (t_end > tau_start)
+    eps = _TIME_TOLERANCE_S  # float32 time stamps of two clocks: 3/30 s vs 1/10 s must compare equal
+    return valid & (t_begin < tau_stop - eps) & (t_end > tau_start + eps)
 
 
 def final_pose_of(rollout: TensorDict) -> torch.Tensor:
