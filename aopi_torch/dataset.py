@@ -186,7 +186,9 @@ class Dataset:
         }
         sel = mask
         if not bool(torch.isin(ints["source"][sel], torch.tensor([int(s) for s in Source])).all()):
-            raise ValueError(f"source must be one of {[int(s) for s in Source]} ({', '.join(Source.__members__)})")
+            raise ValueError(
+                f"source must be one of {[int(s) for s in Source]} ({', '.join(Source.__members__)})"
+            )
         if bool((ints["operator"][sel] < -1).any()):
             raise ValueError("operator must be >= -1 (-1 = none)")
         if bool((ints["run"][sel] < 0).any()):
@@ -371,12 +373,16 @@ class Dataset:
         try:
             manifest = json.loads(manifest_file.read_text())
         except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
-            raise refuse(f"unreadable {_MANIFEST} ({type(err).__name__}: {str(err).splitlines()[0]})") from None
+            raise refuse(
+                f"unreadable {_MANIFEST} ({type(err).__name__}: {str(err).splitlines()[0]})"
+            ) from None
         if not isinstance(manifest, dict) or manifest.get("format") != FORMAT_NAME:
             got = manifest.get("format") if isinstance(manifest, dict) else type(manifest).__name__
             raise refuse(f"format is {got!r}, expected {FORMAT_NAME!r}")
         if manifest.get("version") != FORMAT_VERSION:
-            raise refuse(f"format version {manifest.get('version')!r} is not supported (expected {FORMAT_VERSION})")
+            raise refuse(
+                f"format version {manifest.get('version')!r} is not supported (expected {FORMAT_VERSION})"
+            )
         try:
             e = int(manifest["num_experiments"])
             obs_dim, act_dim = int(manifest["obs_dim"]), int(manifest["act_dim"])
@@ -412,19 +418,25 @@ class Dataset:
             if nbytes and size is None:
                 raise refuse(f"data file {file.name} for key {key!r} is missing")
             if nbytes and size != nbytes:
-                raise refuse(f"data file {file.name} has {size} bytes, expected {nbytes} (truncated or corrupt)")
+                raise refuse(
+                    f"data file {file.name} has {size} bytes, expected {nbytes} (truncated or corrupt)"
+                )
             if verify and nbytes and info.get("sha256") != _sha256(file):
                 raise refuse(f"data file {file.name} fails its sha256 check (corrupt)")
         try:
             stored = TensorDict.load_memmap(path / _DATA_DIR)
-        except Exception as err:  # tensordict raises many types for a damaged meta.json
-            raise refuse(f"unreadable memmap ({type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''})") from None
+        except Exception as err:  # noqa: BLE001 - tensordict raises many types for a damaged meta.json
+            raise refuse(
+                f"unreadable memmap ({type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''})"
+            ) from None
         for key, (dtype, shape) in expected.items():
-            if key not in stored.keys():
+            if key not in stored:
                 raise refuse(f"memmap lacks key {key!r}")
             t = stored[key]
             if t.dtype != dtype or list(t.shape) != shape:
-                raise refuse(f"memmap key {key!r} is {t.dtype} {list(t.shape)}, manifest says {dtype} {shape}")
+                raise refuse(
+                    f"memmap key {key!r} is {t.dtype} {list(t.shape)}, manifest says {dtype} {shape}"
+                )
             ds.data[key][:, :rows] = t
         ds.length = torch.tensor(lengths, dtype=torch.int64)
         return ds

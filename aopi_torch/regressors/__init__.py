@@ -3,5 +3,16 @@
 from __future__ import annotations
 
 from .base import REGRESSORS, FitReport, Regressor, available, make, register
+from .knn import KNNRegressor
+from .mlp import MLPRegressor
 
-__all__ = ["Regressor", "FitReport", "REGRESSORS", "register", "make", "available"]
+__all__ = [
+    "REGRESSORS",
+    "FitReport",
+    "KNNRegressor",
+    "MLPRegressor",
+    "Regressor",
+    "available",
+    "make",
+    "register",
+]

@@ -1,0 +1,230 @@
+"""Behaviour cloning: an MLP ``z -> a`` trained by full-batch Adam on the squared error over D.
+
+E experiments train E independent MLPs in one computation: the weights carry a leading E dim and every
+layer is one ``torch.baddbmm``; the loss is the sum of the per-experiment masked means, so experiment
+``e``'s gradient (and, Adam being element-wise, its whole trajectory) depends only on its own data.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import time
+from typing import Any
+
+import torch
+
+from ._inputs import fit_inputs, masked_mean_std, query_inputs
+from .base import FitReport, register
+
+__all__ = ["MLPRegressor"]
+
+_GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
+
+
+def _holdout_rows(n: int, fraction: float, seed: int) -> torch.Tensor:
+    """``[N]`` bool: row ``i`` is held out iff ``frac((i + 1) · φ + seed · √2) < fraction``.
+
+    A fixed low-discrepancy rule of the row index only, so a padded batched fit holds out the same
+    rows as a separate fit of each experiment.
+    """
+    i = torch.arange(1, n + 1, dtype=torch.float64)
+    u = torch.frac(i * _GOLDEN + (seed * math.sqrt(2.0)) % 1.0)
+    return u < fraction
+
+
+@register("mlp")
+class MLPRegressor:
+    """Behaviour cloning with a tanh MLP, batched over E experiments (E independent networks).
+
+    Inputs and outputs are standardised with the mean / std of each experiment's valid rows. Every
+    experiment starts from the same initial weights (drawn from ``seed``), so a batched fit of E
+    experiments equals E separate fits. A re-fit with the same E and dims warm-starts from the
+    previous weights (``warm_start=True``).
+
+    ``FitReport.loocv_mse`` is **not** a leave-one-out error for this model (that would need N
+    trainings): with ``holdout=0`` it is the training MSE (``extra["loocv_kind"] == "train_mse"``,
+    optimistic); with ``holdout > 0`` that fraction of rows is held out of training and it is their
+    MSE (``"holdout_mse"``). Both are means over rows and action dims, in action units.
+
+    Args:
+        hidden: width of each hidden layer.
+        layers: number of hidden layers.
+        epochs: full-batch Adam steps per fit.
+        lr: Adam learning rate.
+        weight_decay: Adam (L2) weight decay.
+        holdout: fraction of rows kept out of training to estimate the error (0 = none).
+        seed: seed of the initial weights (an explicit ``torch.Generator``; no global state).
+        warm_start: continue from the previous fit's weights when shapes allow.
+
+    >>> obs = torch.linspace(-1, 1, 30)[:, None].expand(30, 3).contiguous()
+    >>> reg = MLPRegressor(hidden=16, epochs=200, seed=0)
+    >>> report = reg.fit(obs, 2 * obs[:, :2])
+    >>> report.extra["loocv_kind"], report.loocv_mse < 1e-2, reg.predict(obs[:4]).shape
+    ('train_mse', True, torch.Size([4, 2]))
+    """
+
+    def __init__(
+        self,
+        hidden: int = 64,
+        *,
+        layers: int = 2,
+        epochs: int = 500,
+        lr: float = 1e-2,
+        weight_decay: float = 0.0,
+        holdout: float = 0.0,
+        seed: int = 0,
+        warm_start: bool = True,
+    ) -> None:
+        if int(hidden) < 1 or int(layers) < 1 or int(epochs) < 0:
+            raise ValueError(f"need hidden >= 1, layers >= 1, epochs >= 0; got {hidden}, {layers}, {epochs}")
+        if not 0.0 <= float(holdout) < 1.0:
+            raise ValueError(f"holdout must lie in [0, 1), got {holdout}")
+        self.hidden = int(hidden)
+        self.layers = int(layers)
+        self.epochs = int(epochs)
+        self.lr = float(lr)
+        self.weight_decay = float(weight_decay)
+        self.holdout = float(holdout)
+        self.seed = int(seed)
+        self.warm_start = bool(warm_start)
+        self._params: list[torch.Tensor] | None = None  # W0, b0, W1, b1, ...; W [E, in, out], b [E, 1, out]
+        self._norm: dict[str, torch.Tensor] | None = None
+        self._batched = False
+
+    # ------------------------------------------------------------------ network
+    def _init_params(self, e: int, d: int, k: int) -> list[torch.Tensor]:
+        gen = torch.Generator().manual_seed(self.seed)
+        sizes = [d] + [self.hidden] * self.layers + [k]
+        params = []
+        for fan_in, fan_out in itertools.pairwise(sizes):
+            bound = 1.0 / math.sqrt(fan_in)  # torch.nn.Linear's default init
+            w = (torch.rand(1, fan_in, fan_out, generator=gen) * 2 - 1) * bound
+            b = (torch.rand(1, 1, fan_out, generator=gen) * 2 - 1) * bound
+            params += [w.expand(e, -1, -1).clone(), b.expand(e, -1, -1).clone()]
+        return params
+
+    @staticmethod
+    def _forward(params: list[torch.Tensor], x: torch.Tensor) -> torch.Tensor:
+        """``x [E, N, d]`` (standardised) -> ``[E, N, k]`` (standardised)."""
+        h = x
+        last = len(params) // 2 - 1
+        for i in range(last + 1):
+            h = torch.baddbmm(params[2 * i + 1], h, params[2 * i])
+            if i < last:
+                h = torch.tanh(h)
+        return h
+
+    # ------------------------------------------------------------------ protocol
+    def fit(
+        self,
+        obs: Any,
+        act: torch.Tensor | None = None,
+        *,
+        lengths: torch.Tensor | None = None,
+        mask: torch.Tensor | None = None,
+    ) -> FitReport:
+        """Train E MLPs on the valid rows; ``loocv_mse`` is the training or held-out MSE (see class doc)."""
+        t0 = time.perf_counter()
+        inp = fit_inputs(obs, act, lengths=lengths, mask=mask, min_rows=1)
+        e, n, d = inp.obs.shape
+        k = inp.act.shape[2]
+        if self.holdout > 0:
+            held = inp.mask & _holdout_rows(n, self.holdout, self.seed)[None, :]
+            train = inp.mask & ~held
+            if bool((held.sum(1) == 0).any() or (train.sum(1) == 0).any()):
+                raise ValueError(
+                    f"holdout={self.holdout} leaves an experiment with no held-out or no training rows "
+                    f"(valid counts {inp.mask.sum(1).tolist()})"
+                )
+        else:
+            held, train = None, inp.mask
+        x_mean, x_std = masked_mean_std(inp.obs, train)
+        y_mean, y_std = masked_mean_std(inp.act, train)
+        x = (inp.obs - x_mean) / x_std
+        y = (inp.act - y_mean) / y_std
+        w_train = train.to(x.dtype)
+        count = w_train.sum(dim=1)
+
+        old = self._params
+        if (
+            self.warm_start
+            and old is not None
+            and tuple(old[0].shape[:2]) == (e, d)
+            and old[-1].shape[-1] == k
+        ):
+            params = [p.detach().clone() for p in old]
+        else:
+            params = self._init_params(e, d, k)
+        for p in params:
+            p.requires_grad_(True)
+        opt = torch.optim.Adam(params, lr=self.lr, weight_decay=self.weight_decay)
+        for _ in range(self.epochs):
+            opt.zero_grad(set_to_none=True)
+            err = ((self._forward(params, x) - y) ** 2).mean(dim=-1)  # [E, N]
+            loss = ((err * w_train).sum(dim=1) / count).sum()  # sum of independent per-experiment means
+            loss.backward()
+            opt.step()
+        self._params = [p.detach() for p in params]
+        self._norm = {"x_mean": x_mean, "x_std": x_std, "y_mean": y_mean, "y_std": y_std}
+        self._batched = inp.batched
+
+        with torch.no_grad():
+            pred = self._forward(self._params, x) * y_std + y_mean
+            err = ((pred - inp.act) ** 2).mean(dim=-1)
+            rows = held if held is not None else train
+            w = rows.to(err.dtype)
+            mse = (err * w).sum(dim=1) / w.sum(dim=1)
+        return FitReport(
+            loocv_mse=mse if inp.batched else float(mse[0]),
+            iterations=self.epochs,
+            seconds=time.perf_counter() - t0,
+            extra={"loocv_kind": "holdout_mse" if held is not None else "train_mse", "holdout": self.holdout},
+        )
+
+    def predict(self, obs: torch.Tensor) -> torch.Tensor:
+        """``[B, d] -> [B, k]`` after an unbatched fit, ``[E, B, d] -> [E, B, k]`` after a batched one."""
+        if self._params is None or self._norm is None:
+            raise RuntimeError("MLPRegressor is not fitted: call fit first")
+        nm = self._norm
+        q = query_inputs(
+            obs,
+            batched=self._batched,
+            num_experiments=self._params[0].shape[0],
+            obs_dim=self._params[0].shape[1],
+        )
+        with torch.no_grad():
+            pred = self._forward(self._params, (q - nm["x_mean"]) / nm["x_std"]) * nm["y_std"] + nm["y_mean"]
+        return pred if self._batched else pred[0]
+
+    def state_dict(self) -> dict[str, Any]:
+        if self._params is None or self._norm is None:
+            raise RuntimeError("MLPRegressor is not fitted: call fit first")
+        return {
+            "config": {
+                "hidden": self.hidden,
+                "layers": self.layers,
+                "epochs": self.epochs,
+                "lr": self.lr,
+                "weight_decay": self.weight_decay,
+                "holdout": self.holdout,
+                "seed": self.seed,
+                "warm_start": self.warm_start,
+            },
+            "params": [p.clone() for p in self._params],
+            **{key: v.clone() for key, v in self._norm.items()},
+            "batched": self._batched,
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        cfg = state["config"]
+        self.hidden, self.layers, self.epochs = int(cfg["hidden"]), int(cfg["layers"]), int(cfg["epochs"])
+        self.lr, self.weight_decay, self.holdout = (
+            float(cfg["lr"]),
+            float(cfg["weight_decay"]),
+            float(cfg["holdout"]),
+        )
+        self.seed, self.warm_start = int(cfg["seed"]), bool(cfg["warm_start"])
+        self._params = [p.clone() for p in state["params"]]
+        self._norm = {key: state[key].clone() for key in ("x_mean", "x_std", "y_mean", "y_std")}
+        self._batched = bool(state["batched"])
