@@ -1,0 +1,145 @@
+"""The reproduction of section 3 of the source: four policies × seeds in one batch, Table 2 and Figs. 4-6.
+
+:func:`reproduce` runs a :class:`~aopi_torch.trainer.Trainer` over every (variant, seed), then
+:func:`build_summary` turns the result into the ``summary.json`` dict::
+
+    {"seeds": [...], "config": {...},
+     "policies": {NAME: {"success_rate": STAT, "pos_error_m": STAT, "heading_error_rad": STAT,
+                         "dataset_size": STAT, "practice_runs": int,
+                         "curve": [{"run": int, "success_rate": float, "pos_error_m": float,
+                                    "heading_error_rad": float, "dataset_size": float}, ...]}}}
+
+with ``STAT = {"mean": float, "ci95": [lo, hi], "per_seed": [...]}`` (95 % t interval over seeds) and NAME
+in ``base``, ``fb``, ``fb_h``, ``m_demo``. ``success_rate`` is a fraction in [0, 1]. A curve point is the
+mean over seeds of the intermediate policies after ``run`` practice runs (a seed stopped early by the
+plateau rule keeps its last value). The file holds no timings, so one seed list gives one file, byte for
+byte.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any, Callable
+
+import torch
+
+from .config import TrainConfig
+from .logging import TensorBoardLogger
+from .metrics import mean_ci95
+from .trainer import RoundInfo, Trainer, TrainResult, experiment_names
+
+__all__ = ["PAPER_SUCCESS_PERCENT", "build_summary", "write_summary", "format_table", "reproduce"]
+
+#: Table 2 of the source: execution percent success on the test set
+PAPER_SUCCESS_PERCENT = {"base": 32, "fb": 88, "fb_h": 92, "m_demo": 80}
+_KEYS = ("success_rate", "pos_error_m", "heading_error_rad", "dataset_size")
+
+
+def _carry_forward(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """``values [S, n]`` with each unmasked entry replaced by the last masked one before it."""
+    n = values.shape[1]
+    pos = torch.where(mask, torch.arange(n)[None, :], torch.zeros((), dtype=torch.int64)).cummax(1).values
+    return values.gather(1, pos)
+
+
+def build_summary(result: TrainResult) -> dict[str, Any]:
+    """The ``summary.json`` dict of a :class:`TrainResult` (schema in the module docstring).
+
+    >>> import torch
+    >>> from aopi_torch.trainer import TrainResult
+    >>> cfg = TrainConfig(seeds=[0, 1], variants=["base"])
+    >>> one = lambda v: torch.tensor([[v], [v + 1.0]])
+    >>> res = TrainResult(cfg, [("base", 0), ("base", 1)], [0],
+    ...     {k: one(0.0) for k in ("success_rate", "pos_error_m", "heading_error_rad", "dataset_size")},
+    ...     torch.ones(2, 1, dtype=torch.bool), {}, torch.zeros(2, dtype=torch.int64), None, None, None, None, None)
+    >>> s = build_summary(res)
+    >>> s["policies"]["base"]["success_rate"]["per_seed"], s["policies"]["base"]["curve"][0]["success_rate"]
+    ([0.0, 1.0], 0.5)
+    """
+    cfg = result.config
+    policies: dict[str, Any] = {}
+    runs = torch.tensor(result.eval_runs, dtype=torch.int64)
+    for v in cfg.variants:
+        idx = result.index(v)
+        mask = result.curve_mask[idx]  # [S, n]
+        seen = mask.any(0)
+        # the final point of each seed is its last evaluation
+        last = (mask.to(torch.int64) * torch.arange(mask.shape[1])[None, :]).amax(1)
+        finals = {k: result.curve[k][idx].gather(1, last[:, None]).squeeze(1) for k in _KEYS}
+        entry: dict[str, Any] = {k: mean_ci95(finals[k]) for k in _KEYS}
+        entry["practice_runs"] = int(runs[last].max())
+        curve = []
+        carried = {k: _carry_forward(result.curve[k][idx], mask) for k in _KEYS}
+        for j in seen.nonzero().flatten().tolist():
+            point: dict[str, Any] = {"run": int(runs[j])}
+            point.update({k: float(carried[k][:, j].mean()) for k in _KEYS})
+            curve.append(point)
+        entry["curve"] = curve
+        policies[v] = entry
+    return {"seeds": list(cfg.seeds), "config": cfg.to_dict(), "policies": policies}
+
+
+def write_summary(summary: dict[str, Any], path: str | os.PathLike) -> None:
+    """Write ``summary`` as indented JSON (keys in schema order)."""
+    Path(path).write_text(json.dumps(summary, indent=2) + "\n")
+
+
+def _fmt_stat(stat: dict[str, Any], scale: float = 1.0, digits: int = 2) -> str:
+    lo, hi = stat["ci95"]
+    mean = stat["mean"] * scale
+    if lo is None:
+        return f"{mean:.{digits}f}"
+    return f"{mean:.{digits}f} [{lo * scale:.{digits}f}, {hi * scale:.{digits}f}]"
+
+
+def format_table(summary: dict[str, Any]) -> str:
+    """The Table 2 analogue as text: success % (95 % CI), mean errors, dataset size, and the source's value."""
+    from .figures import POLICY_LABELS
+
+    n = len(summary["seeds"])
+    head = (f"{'policy':<8} {'success % [95% CI]':<22} {'paper %':>7}  {'pos error m':<20} "
+            f"{'heading error rad':<20} {'dataset size':<24} {'runs':>4}")
+    lines = [f"Table 2 analogue — test-set success over {n} seed(s), mean [95% CI]", head, "-" * len(head)]
+    for name, p in summary["policies"].items():
+        paper = PAPER_SUCCESS_PERCENT.get(name)
+        lines.append(
+            f"{POLICY_LABELS.get(name, name):<8} {_fmt_stat(p['success_rate'], 100.0, 1):<22} "
+            f"{'' if paper is None else paper:>7}  {_fmt_stat(p['pos_error_m']):<20} "
+            f"{_fmt_stat(p['heading_error_rad']):<20} {_fmt_stat(p['dataset_size'], 1.0, 0):<24} "
+            f"{p['practice_runs']:>4}"
+        )
+    return "\n".join(lines)
+
+
+def reproduce(
+    config: TrainConfig,
+    *,
+    out_dir: str | os.PathLike | None = None,
+    logdir: str | os.PathLike | None = None,
+    teacher: Any = None,
+    regressor: str | Callable[[], Any] | None = None,
+    callback: Callable[[RoundInfo], None] | None = None,
+    path_figures: bool = True,
+) -> tuple[dict[str, Any], TrainResult]:
+    """Run every (variant, seed) of ``config`` in one batch; write ``summary.json`` and the figures.
+
+    out_dir: where ``summary.json``, ``fig4_final_errors.png``, ``fig5_intermediate_errors.png`` and
+    ``fig6_dataset_growth.png`` go (None: nothing written); logdir: TensorBoard root, one run folder per
+    experiment (None: no TensorBoard). Returns ``(summary, result)``.
+    """
+    names = experiment_names(config.variants, config.seeds)
+    with TensorBoardLogger(logdir, names) as logger:
+        trainer = Trainer(config, teacher=teacher, regressor=regressor, logger=logger, callback=callback,
+                          path_figures=path_figures)
+        result = trainer.run()
+    summary = build_summary(result)
+    if out_dir is not None:
+        from .figures import save_summary_figures
+
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        write_summary(summary, out / "summary.json")
+        save_summary_figures(summary, out)
+    return summary, result

@@ -1,0 +1,603 @@
+"""The A-OPI trainer (Algorithm 1 of the source), batched over experiments and goals.
+
+One :class:`Trainer` runs ``E = len(variants) × len(seeds)`` independent learners in one computation: the
+Dataset is ``[E, capacity]``, the regressor is fitted batched over E (each experiment its own Σ⁻¹), and every
+rollout is ``[E, B]`` — ``B`` practice goals per round (``B = 1`` is the source's protocol) or ``N`` test
+goals at an evaluation. There is no Python loop over experiments or goals.
+
+**Variants in one batch.** Experiment ``e`` runs practice rounds ``1 … R_e`` (``R = 0`` for ``base``; 60 / 59
+/ 51 for ``fb`` / ``fb_h`` / ``m_demo`` by default). Each round, a mask decides per experiment what the
+teacher gives:
+
+- *feedback* (``fb``; ``fb_h`` after its first ``fb_h_demo_runs`` rounds): the learner executes the practice
+  goal, the teacher advises (advice-operators over segments), F3MRP turns the advice into corrected points
+  (``Source.CORRECTION``); only the executions that get feedback are shown to the teacher;
+- *more demonstration* (``m_demo``; ``fb_h`` for its first rounds): the teacher demonstrates the practice
+  goal and the whole demonstration joins D (``Source.MORE_DEMO``);
+- nothing, once ``R_e`` rounds are done (or the test score has plateaued): the experiment stops adding data
+  and is no longer evaluated; its final scores are those of its last evaluation.
+
+Within a seed, all variants share the demonstration set, the practice goals (in the same order) and the test
+set; the demonstrations of a practice goal are given once per seed and shared by ``m_demo`` and ``fb_h``.
+So ``base`` is exactly every variant's starting policy, and ``fb_h``'s dataset after its demonstration
+rounds *is* ``m_demo``'s dataset after that many runs — the source's "seeded with an intermediate version of
+M-Demo (after 23 practice runs)".
+
+Random streams: goal sets are drawn per seed (independent of what else is in the batch); the simulator's and
+the teacher's noise come from generators seeded from the whole seed list, so one seed's numbers depend on
+which other seeds share its batch (a batch is reproducible as a whole).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Mapping, Protocol, Sequence
+
+import torch
+from tensordict import TensorDict
+
+from .config import TrainConfig
+from .dataset import Dataset, Source
+from .logging import TensorBoardLogger
+from .metrics import FinalErrors, final_errors
+
+__all__ = [
+    "GoalSets",
+    "make_goal_sets",
+    "RoundInfo",
+    "TrainResult",
+    "Trainer",
+    "CombinedTeacher",
+    "make_teacher",
+    "experiment_names",
+    "mix_seeds",
+]
+
+_SOURCE_NAMES = {int(s): s.name.lower() for s in Source}
+
+
+def mix_seeds(seeds: Sequence[int], salt: int = 0) -> int:
+    """One deterministic 63-bit seed from a seed list (for the batch-wide env / teacher generators).
+
+    >>> mix_seeds([0, 1]) == mix_seeds([0, 1]), mix_seeds([0, 1]) == mix_seeds([1, 0])
+    (True, False)
+    """
+    h = 1469598103934665603 ^ (salt * 0x9E3779B97F4A7C15)
+    for s in seeds:
+        h = ((h ^ (int(s) & 0xFFFFFFFFFFFFFFFF)) * 1099511628211) % (1 << 64)
+    return h % (1 << 63)
+
+
+def experiment_names(variants: Sequence[str], seeds: Sequence[int]) -> list[str]:
+    """Run-folder name of each experiment, variant-major: ``["fb-seed3", "fb-seed7", ...]``."""
+    return [f"{v}-seed{s}" for v in variants for s in seeds]
+
+
+# ----------------------------------------------------------------------------------------------- goals
+
+
+@dataclass
+class GoalSets:
+    """Per-seed goal sets ``(x_g, y_g, θ_g)``, shared by the variants of a seed.
+
+    demo: ``[S, num_demos, 3]``; practice: ``[S, P, 3]`` (already in the random draw order: round ``r``
+    uses columns ``(r-1)·B … r·B-1``, i.e. drawn without replacement); test: ``[S, N, 3]``.
+    """
+
+    demo: torch.Tensor
+    practice: torch.Tensor
+    test: torch.Tensor
+
+    def __post_init__(self) -> None:
+        for name in ("demo", "practice", "test"):
+            t = getattr(self, name)
+            if t.dim() != 3 or t.shape[-1] != 3:
+                raise ValueError(f"GoalSets.{name} must be [S, n, 3], got {tuple(t.shape)}")
+        if not (self.demo.shape[0] == self.practice.shape[0] == self.test.shape[0]):
+            raise ValueError("GoalSets: demo, practice and test must have the same number of seeds")
+
+
+def _uniform_goals(gen: torch.Generator, n: int, low: torch.Tensor, high: torch.Tensor) -> torch.Tensor:
+    u = torch.rand(n, 3, generator=gen, dtype=torch.float64)
+    return (low + u * (high - low)).to(torch.float32)
+
+
+def make_goal_sets(
+    seeds: Sequence[int],
+    *,
+    num_demos: int,
+    num_practice: int,
+    num_test: int,
+    demo_goals: Callable[[int, torch.Generator], torch.Tensor] | None = None,
+    bounds: Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]] | None = None,
+) -> GoalSets:
+    """Draw each seed's demonstration, practice and test goals with its own ``torch.Generator(seed)``.
+
+    ``demo_goals(n, gen) -> [n, 3]`` picks the demonstrated goals (default: uniform within the env's
+    ``DEFAULT_GOAL_BOUNDS``); practice and test goals are drawn uniformly within
+    ``bounds(demo_goals) -> (low [3], high [3])`` (default: the bounding box of the demonstrated goals — "drawn
+    uniformly within the bounds of the demonstration dataset"). Shapes: see :class:`GoalSets`.
+
+    >>> gs = make_goal_sets([0, 1], num_demos=9, num_practice=5, num_test=4)
+    >>> gs.demo.shape, gs.practice.shape, gs.test.shape
+    (torch.Size([2, 9, 3]), torch.Size([2, 5, 3]), torch.Size([2, 4, 3]))
+    >>> bool((gs.test[0] >= gs.demo[0].min(0).values).all())
+    True
+    """
+    from .envs.goals import DEFAULT_GOAL_BOUNDS, sample_goals
+
+    def default_demo(n: int, gen: torch.Generator) -> torch.Tensor:
+        return sample_goals((n,), bounds=DEFAULT_GOAL_BOUNDS, generator=gen)
+
+    def demo_bounds(d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return d.min(0).values, d.max(0).values
+
+    demo_fn = demo_goals or default_demo
+    bounds_fn = bounds or demo_bounds
+    demo, practice, test = [], [], []
+    for s in seeds:  # per seed (a handful), so each seed's goals do not depend on the others
+        gen = torch.Generator().manual_seed(int(s))
+        d = demo_fn(num_demos, gen).to(torch.float32)
+        low, high = (torch.as_tensor(b, dtype=torch.float64) for b in bounds_fn(d))
+        demo.append(d)
+        practice.append(_uniform_goals(gen, num_practice, low, high))
+        test.append(_uniform_goals(gen, num_test, low, high))
+    return GoalSets(torch.stack(demo), torch.stack(practice), torch.stack(test))
+
+
+# ---------------------------------------------------------------------------------------------- result
+
+
+@dataclass
+class RoundInfo:
+    """What one practice round did (handed to the progress callback). Tensors are ``[E]``."""
+
+    run: int
+    active: torch.Tensor
+    dataset_size: torch.Tensor
+    added: torch.Tensor
+    loocv_mse: torch.Tensor | None
+    evaluated: bool
+    success_rate: torch.Tensor | None = None
+    seconds: float = 0.0
+
+
+@dataclass
+class TrainResult:
+    """Everything a batch of experiments produced.
+
+    experiments: ``[(variant, seed)]`` of length E (variant-major); eval_runs: the practice-run count at
+    each evaluation; curve: ``key -> [E, n_eval]`` (``success_rate``, ``pos_error_m``, ``heading_error_rad``,
+    ``dataset_size``) with ``curve_mask [E, n_eval]`` (True where experiment e was evaluated); final:
+    ``key -> [E]`` at each experiment's last evaluation; practice_runs: ``[E]`` runs done;
+    sizes: ``[E, R+1]`` dataset size after each run (run 0 = demonstrations); added: ``[E, R+1, 3]`` points
+    added per run by :class:`Source`; operator_counts: ``[E, R+1, n_ops]`` advice per operator.
+    """
+
+    config: TrainConfig
+    experiments: list[tuple[str, int]]
+    eval_runs: list[int]
+    curve: dict[str, torch.Tensor]
+    curve_mask: torch.Tensor
+    final: dict[str, torch.Tensor]
+    practice_runs: torch.Tensor
+    sizes: torch.Tensor
+    added: torch.Tensor
+    operator_counts: torch.Tensor
+    dataset: Dataset
+    regressor: Any
+    seconds: float = 0.0
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def names(self) -> list[str]:
+        return [f"{v}-seed{s}" for v, s in self.experiments]
+
+    def index(self, variant: str) -> torch.Tensor:
+        """``[S]`` experiment indices of ``variant`` (in seed order)."""
+        return torch.tensor([i for i, (v, _) in enumerate(self.experiments) if v == variant], dtype=torch.int64)
+
+
+class _Policy(Protocol):
+    def __call__(self, obs: torch.Tensor) -> torch.Tensor: ...
+
+
+# --------------------------------------------------------------------------------------------- trainer
+
+
+class CombinedTeacher:
+    """A teacher whose advice and demonstrations come from two objects (e.g. recorded advice, scripted demos).
+
+    advisor: has ``advise(rollout, *, run)``; demonstrator: has ``demonstrate(goals)``; log: an optional
+    ``AdviceLog`` every advice is written to.
+
+    >>> class Quiet:
+    ...     def advise(self, rollout, *, run):
+    ...         from aopi_torch.f3mrp import empty_advice
+    ...         return empty_advice()
+    >>> CombinedTeacher(Quiet(), None).advise(None, run=1).batch_size
+    torch.Size([0])
+    """
+
+    def __init__(self, advisor: Any, demonstrator: Any, *, log: Any = None) -> None:
+        self.advisor = advisor
+        self.demonstrator = demonstrator
+        self.log = log
+        ops = getattr(advisor, "operators", None)
+        if ops is not None:
+            self.operators = ops
+
+    def advise(self, rollout: TensorDict, *, run: int) -> TensorDict:
+        advice = self.advisor.advise(rollout, run=run)
+        if self.log is not None and advice.batch_size[0] > 0:
+            self.log.write(rollout, advice, run=run)
+        return advice
+
+    def demonstrate(self, goals: torch.Tensor) -> TensorDict:
+        return self.demonstrator.demonstrate(goals)
+
+
+def make_teacher(
+    name: str,
+    *,
+    seed: int,
+    env_params: Any = None,
+    advice_log: str | None = None,
+    record_advice: str | None = None,
+) -> Any:
+    """Build a named teacher: ``"scripted"`` (scripted demonstrator and advisor) or ``"recorded"``
+    (advice replayed from the JSONL ``advice_log``, demonstrations from the scripted demonstrator).
+    ``record_advice``: a JSONL path every advice given is appended to (replayable with ``"recorded"``).
+
+    >>> make_teacher("recorded", seed=0)
+    Traceback (most recent call last):
+    ...
+    ValueError: the recorded teacher needs an advice log (advice_log=...)
+    """
+    from .teachers import AdviceLog, RecordedTeacher, ScriptedTeacher
+    from .teachers.demonstrator import Demonstrator
+
+    if name not in ("scripted", "recorded"):
+        raise ValueError(f"unknown teacher {name!r}; choose 'scripted' or 'recorded'")
+    if name == "recorded" and advice_log is None:
+        raise ValueError("the recorded teacher needs an advice log (advice_log=...)")
+    kw: dict[str, Any] = {} if env_params is None else {"params": env_params}
+    demonstrator = Demonstrator(seed=mix_seeds([seed], salt=3), **kw)
+    log = AdviceLog(record_advice) if record_advice is not None else None
+    if name == "scripted":
+        return ScriptedTeacher(demonstrator=demonstrator, seed=mix_seeds([seed], salt=4), log=log)
+    return CombinedTeacher(RecordedTeacher(advice_log), demonstrator, log=log)
+
+
+class Trainer:
+    """A-OPI (Algorithm 1) for every (variant, seed) of ``config`` at once.
+
+    Args:
+        config: the experiment batch (:class:`~aopi_torch.config.TrainConfig`).
+        teacher: any object with the ``Teacher`` protocol (``advise(rollout, *, run)``,
+            ``demonstrate(goals)``); default: ``ScriptedTeacher`` seeded from the config's seeds.
+        regressor: a registry name (``"kernel"``, ``"knn"``, ``"mlp"``, or your own) or a zero-argument
+            factory returning a ``Regressor``; default ``config.regressor`` with ``config.regressor_kwargs``.
+        logger: a :class:`TensorBoardLogger` with one run per experiment (default: silent).
+        goal_sets: per-seed goals (default: :func:`make_goal_sets` from the config).
+        env_params: ``SegwayParams`` for the simulator (default: the env's defaults).
+        callback: called with a :class:`RoundInfo` after the demonstration phase and every round
+            (the CLI draws its progress bar with it).
+        path_figures: log a ground-path figure of the test set per experiment at each evaluation.
+
+    >>> cfg = TrainConfig(seeds=[0], variants=["base", "fb"], practice_runs={"fb": 2},
+    ...                   num_test_goals=4, eval_every=2)
+    >>> result = Trainer(cfg).run()                                           # doctest: +SKIP
+    >>> result.final["success_rate"].shape, result.curve_mask.shape          # doctest: +SKIP
+    (torch.Size([2]), torch.Size([2, 2]))
+    """
+
+    def __init__(
+        self,
+        config: TrainConfig,
+        *,
+        teacher: Any = None,
+        regressor: str | Callable[[], Any] | None = None,
+        logger: TensorBoardLogger | None = None,
+        goal_sets: GoalSets | None = None,
+        env_params: Any = None,
+        callback: Callable[[RoundInfo], None] | None = None,
+        path_figures: bool = True,
+        operators: Sequence[Any] | None = None,
+    ) -> None:
+        self.config = config
+        self.experiments = [(v, s) for v in config.variants for s in config.seeds]
+        E, S = len(self.experiments), len(config.seeds)
+        self.E, self.S = E, S
+        self.seed_index = torch.tensor([config.seeds.index(s) for _, s in self.experiments], dtype=torch.int64)
+        self.variant = [v for v, _ in self.experiments]
+        self.runs = torch.tensor([config.runs_for(v) for v in self.variant], dtype=torch.int64)
+        self.env_params = env_params
+        self.teacher = teacher if teacher is not None else make_teacher(
+            config.teacher, seed=mix_seeds(config.seeds, salt=2), env_params=env_params
+        )
+        if regressor is None:
+            regressor = config.regressor
+        if isinstance(regressor, str):
+            from .regressors import make
+
+            name, kw = regressor, dict(config.regressor_kwargs)
+            self._make_regressor: Callable[[], Any] = lambda: make(name, **kw)
+        elif callable(regressor):
+            self._make_regressor = regressor
+        else:
+            raise TypeError(f"regressor must be a registry name or a factory, got {type(regressor).__name__}")
+        self.logger = logger if logger is not None else TensorBoardLogger(None, experiment_names(
+            config.variants, config.seeds))
+        if len(self.logger.run_names) != E:
+            raise ValueError(f"logger has {len(self.logger.run_names)} runs for {E} experiments")
+        B = config.goals_per_round
+        self.goal_sets = goal_sets if goal_sets is not None else make_goal_sets(
+            config.seeds, num_demos=config.num_demos, num_practice=max(config.max_runs, 1) * B,
+            num_test=config.num_test_goals,
+        )
+        if self.goal_sets.practice.shape[1] < config.max_runs * B:
+            raise ValueError(
+                f"practice set holds {self.goal_sets.practice.shape[1]} goals; {config.max_runs} runs × {B} "
+                "goals need more (goals are drawn without replacement)"
+            )
+        if self.goal_sets.demo.shape[0] != S:
+            raise ValueError(f"goal sets are for {self.goal_sets.demo.shape[0]} seeds, config has {S}")
+        self.callback = callback
+        self.path_figures = path_figures
+        if operators is None:
+            operators = getattr(self.teacher, "operators", None)
+        if operators is None:
+            from .operators import POSITIONING
+
+            operators = POSITIONING
+        self.operators = tuple(operators)
+        self.dataset: Dataset | None = None
+        self.regressor: Any = None
+
+    # ------------------------------------------------------------------------------------ helpers
+    def _env(self, batch_size: list[int], salt: int) -> Any:
+        from .envs import SegwayEnv
+
+        kw: dict[str, Any] = {"seed": mix_seeds(self.config.seeds, salt=salt)}
+        if self.env_params is not None:
+            kw["params"] = self.env_params
+        if self.config.max_steps is not None:
+            kw["max_steps"] = self.config.max_steps
+        return SegwayEnv(batch_size=batch_size, **kw)
+
+    def _rollout(self, env: Any, goals: torch.Tensor) -> TensorDict:
+        from .envs import rollout
+
+        reg = self.regressor
+
+        def policy(obs: torch.Tensor) -> torch.Tensor:
+            with torch.no_grad():
+                return reg.predict(obs)
+
+        return rollout(env, policy, goals, max_steps=self.config.max_steps)
+
+    def _fit(self) -> torch.Tensor:
+        report = self.regressor.fit(self.dataset)
+        mse = torch.as_tensor(report.loocv_mse, dtype=torch.float32).reshape(-1)
+        return mse.expand(self.E) if mse.numel() == 1 else mse
+
+    def _inv_bandwidth(self) -> torch.Tensor | None:
+        """``[E, obs_dim]`` Σ⁻¹ diagonal of a kernel regressor, when it has one."""
+        reg = self.regressor
+        for name in ("inv_bandwidth", "inv_bandwidths"):
+            v = getattr(reg, name, None)
+            if callable(v):
+                v = v()
+            if isinstance(v, torch.Tensor):
+                return v.detach().reshape(self.E, -1)
+        log_s = getattr(reg, "log_s", None)
+        if isinstance(log_s, torch.Tensor):
+            return log_s.detach().exp().reshape(self.E, -1)
+        return None
+
+    @staticmethod
+    def _trace_rows(demo: TensorDict) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """A demonstration rollout ``[S, B, T]`` as flat rows ``[S, B·T, .]`` plus valid mask and step."""
+        S, B, T = demo.batch_size
+        obs = demo["observation"].reshape(S, B * T, -1)
+        act = demo["action"].reshape(S, B * T, -1)
+        valid = demo["valid"].to(torch.bool).reshape(S, B * T)
+        step = torch.arange(T).repeat(B).expand(S, B * T)
+        return obs, act, valid, step
+
+    def _append_demos(self, demo: TensorDict, who: torch.Tensor, *, source: Source, run: int) -> None:
+        """Append per-seed demonstrations ``[S, B, T]`` to the experiments ``who [E]`` (bool) of each seed."""
+        obs, act, valid, step = self._trace_rows(demo)
+        si = self.seed_index
+        self.dataset.append(
+            obs[si], act[si], mask=valid[si] & who[:, None], source=int(source), run=run, step=step[si]
+        )
+
+    def _evaluate(self, env: Any, goals: torch.Tensor) -> tuple[FinalErrors, TensorDict]:
+        from .envs import final_pose
+
+        ro = self._rollout(env, goals)
+        return final_errors(final_pose(ro), goals), ro
+
+    def _log_eval(self, run: int, scores: dict[str, torch.Tensor], who: torch.Tensor, ro: TensorDict,
+                  errs: FinalErrors, goals: torch.Tensor) -> None:
+        log = self.logger
+        if not log.enabled:
+            return
+        for key, v in scores.items():
+            log.scalars(f"eval/{key}", v, run, mask=who)
+        if self.path_figures:
+            from .figures import ground_paths_figure
+
+            figs = {}
+            for e in who.nonzero().flatten().tolist():  # figures: I/O, one per experiment
+                name = log.run_names[e]
+                figs[e] = ground_paths_figure(
+                    ro["pose"][e], ro["valid"][e], goals[e], errs.success[e],
+                    title=f"{name}, run {run}: success {float(scores['success_rate'][e]):.0%}",
+                )
+            log.figure("eval/ground_paths", figs, run)
+
+    # ---------------------------------------------------------------------------------------- run
+    def run(self) -> TrainResult:
+        """Demonstration phase, then practice rounds with evaluations; returns a :class:`TrainResult`."""
+        t_start = time.perf_counter()
+        cfg, E, S = self.config, self.E, self.S
+        B = cfg.goals_per_round
+        log = self.logger
+        variant = self.variant
+        is_fb = torch.tensor([v == "fb" for v in variant])
+        is_fbh = torch.tensor([v == "fb_h" for v in variant])
+        is_md = torch.tensor([v == "m_demo" for v in variant])
+        R = int(self.runs.max()) if E else 0
+        n_src = len(Source)
+        n_ops = len(self.operators)
+
+        self.dataset = Dataset(E, capacity=max(1024, 1 << (cfg.num_demos * 128).bit_length()))
+        self.regressor = self._make_regressor()
+        sizes = torch.zeros(E, R + 1, dtype=torch.int64)
+        added = torch.zeros(E, R + 1, n_src, dtype=torch.int64)
+        op_counts = torch.zeros(E, R + 1, n_ops, dtype=torch.int64)
+
+        # demonstration phase (Algorithm 1, lines 1-2): each seed's demonstrations, shared by its variants
+        demo = self.teacher.demonstrate(self.goal_sets.demo)
+        self._append_demos(demo, torch.ones(E, dtype=torch.bool), source=Source.DEMO, run=0)
+        mse = self._fit()
+        sizes[:, 0] = self.dataset.length
+        added[:, 0] = self.dataset.counts_by_source()
+        self._log_round(0, torch.ones(E, dtype=torch.bool), added[:, 0], op_counts[:, 0], mse)
+
+        test_goals = self.goal_sets.test[self.seed_index]  # [E, N, 3]
+        practice_env = self._env([E, B], salt=0) if R > 0 else None
+        eval_env = self._env([E, test_goals.shape[1]], salt=1)
+
+        eval_runs: list[int] = []
+        curve_vals: list[dict[str, torch.Tensor]] = []
+        curve_who: list[torch.Tensor] = []
+        stopped = torch.zeros(E, dtype=torch.bool)
+        best = torch.full((E,), -1.0)
+        since_best = torch.zeros(E, dtype=torch.int64)
+
+        def evaluate(run: int, who: torch.Tensor) -> dict[str, torch.Tensor]:
+            errs, ro = self._evaluate(eval_env, test_goals)
+            scores = errs.mean(-1)
+            scores["dataset_size"] = self.dataset.length.to(torch.float32)
+            eval_runs.append(run)
+            curve_vals.append({k: v.clone() for k, v in scores.items()})
+            curve_who.append(who.clone())
+            self._log_eval(run, scores, who, ro, errs, test_goals)
+            return scores
+
+        scores = evaluate(0, torch.ones(E, dtype=torch.bool))
+        best = scores["success_rate"].clone()
+        if self.callback:
+            self.callback(RoundInfo(0, torch.ones(E, dtype=torch.bool), self.dataset.length.clone(),
+                                    added[:, 0].sum(-1), mse, True, scores["success_rate"],
+                                    time.perf_counter() - t_start))
+
+        ops = self.operators
+        last_round = 0
+        for r in range(1, R + 1):
+            t_round = time.perf_counter()
+            active = (self.runs >= r) & ~stopped
+            if not bool(active.any()):
+                break
+            last_round = r
+            fb_mode = active & (is_fb | (is_fbh & (r > cfg.fb_h_demo_runs)))
+            demo_mode = active & (is_md | (is_fbh & (r <= cfg.fb_h_demo_runs)))
+            before = self.dataset.counts_by_source()
+            goals_s = self.goal_sets.practice[:, (r - 1) * B : r * B]  # [S, B, 3], without replacement
+
+            if bool(fb_mode.any()):
+                # execute (lines 4-9), then advise (line 10) on the executions that get feedback
+                ro = self._rollout(practice_env, goals_s[self.seed_index])
+                sub = fb_mode.nonzero().flatten()
+                advice = self.teacher.advise(ro[sub], run=r)
+                if advice.batch_size[0] > 0:
+                    advice = advice.clone()
+                    advice["exp"] = sub[advice["exp"]]
+                    from .f3mrp import corrections
+
+                    rows = corrections(ro, advice, run=r, operators=ops)  # lines 11-18
+                    self.dataset.append(**rows)
+                    op_counts[:, r] = torch.bincount(
+                        advice["exp"] * n_ops + advice["operator"], minlength=E * n_ops
+                    ).reshape(E, n_ops)
+            if bool(demo_mode.any()):
+                # M-Demo: the teacher demonstrates the practice goal; the whole demonstration joins D
+                demo = self.teacher.demonstrate(goals_s)
+                self._append_demos(demo, demo_mode, source=Source.MORE_DEMO, run=r)
+
+            added[:, r] = self.dataset.counts_by_source() - before
+            sizes[:, r] = self.dataset.length
+            changed = bool(added[:, r].sum() > 0)
+            mse = self._fit() if changed else None  # line 19: re-derive (warm-started)
+            self._log_round(r, active, added[:, r], op_counts[:, r], mse)
+
+            due = active & ((self.runs == r) | torch.tensor(r % cfg.eval_every == 0))
+            evaluated = bool(due.any())
+            scores = None
+            if evaluated:
+                scores = evaluate(r, due)
+                if cfg.plateau_patience is not None:
+                    improved = scores["success_rate"] > best + 1e-9
+                    best = torch.where(due & improved, scores["success_rate"], best)
+                    since_best = torch.where(due, torch.where(improved, 0, since_best + 1), since_best)
+                    stopped |= due & (since_best >= cfg.plateau_patience)
+            if self.callback:
+                self.callback(RoundInfo(r, active, self.dataset.length.clone(), added[:, r].sum(-1), mse,
+                                        evaluated, None if scores is None else scores["success_rate"],
+                                        time.perf_counter() - t_round))
+
+        # rounds not run (every experiment had stopped): the sizes stay where they were
+        sizes[:, last_round + 1 :] = sizes[:, last_round : last_round + 1]
+
+        keys = ("success_rate", "pos_error_m", "heading_error_rad", "dataset_size")
+        curve = {k: torch.stack([c[k] for c in curve_vals], dim=1) for k in keys}
+        curve_mask = torch.stack(curve_who, dim=1)
+        last_eval = (curve_mask.to(torch.int64) * torch.arange(len(eval_runs))[None, :]).amax(1)
+        final = {k: curve[k].gather(1, last_eval[:, None]).squeeze(1) for k in keys}
+        practice_runs = torch.tensor(eval_runs, dtype=torch.int64)[last_eval]
+
+        self.logger.hparams(
+            [self._hparams(e, int(practice_runs[e])) for e in range(E)],
+            [{f"final/{k}": float(final[k][e]) for k in keys} for e in range(E)],
+        )
+        self.logger.flush()
+        return TrainResult(
+            config=cfg, experiments=list(self.experiments), eval_runs=eval_runs, curve=curve,
+            curve_mask=curve_mask, final=final, practice_runs=practice_runs, sizes=sizes, added=added,
+            operator_counts=op_counts, dataset=self.dataset, regressor=self.regressor,
+            seconds=time.perf_counter() - t_start,
+        )
+
+    def _hparams(self, e: int, runs_done: int) -> dict[str, Any]:
+        v, s = self.experiments[e]
+        cfg = self.config
+        return {
+            "variant": v, "seed": s, "regressor": cfg.regressor if isinstance(cfg.regressor, str) else "custom",
+            "teacher": cfg.teacher, "num_demos": cfg.num_demos, "goals_per_round": cfg.goals_per_round,
+            "practice_runs": runs_done, "num_test_goals": cfg.num_test_goals,
+        }
+
+    def _log_round(self, run: int, active: torch.Tensor, added: torch.Tensor, ops: torch.Tensor,
+                   mse: torch.Tensor | None) -> None:
+        log = self.logger
+        if not log.enabled:
+            return
+        log.scalars("data/size", self.dataset.length, run, mask=active)
+        log.scalars("data/added", added.sum(-1), run, mask=active)
+        for i, name in _SOURCE_NAMES.items():
+            log.scalars(f"data/added/{name}", added[:, i], run, mask=active)
+        if mse is not None:
+            log.scalars("fit/loocv_mse", mse, run, mask=active)
+            inv_bw = self._inv_bandwidth()
+            if inv_bw is not None:
+                for i in range(inv_bw.shape[1]):
+                    log.scalars(f"fit/inv_bandwidth/{i}", inv_bw[:, i], run, mask=active)
+        if run > 0:
+            for j, op in enumerate(self.operators):
+                name = getattr(op, "name", str(j))
+                log.scalars(f"teacher/operator/{name}", ops[:, j], run, mask=active)
