@@ -1,0 +1,375 @@
+"""Batched Segway RMP simulator for the spatial positioning task (section 3.1.1 of the source).
+
+The robot is a black box (the source: "we treat Segway RMP control as a black box"): a balancing
+two-wheeled base that takes a translational and a rotational speed command at 30 Hz.
+
+Dynamics of one control period (``dt_s = 1/30``), per environment:
+
+1. the command ``(v, ω)`` is clipped to the action bounds;
+2. a reference follows it through acceleration limits (rate limiter), ``ref``;
+3. the balancing base follows the reference through a first-order lag ``body`` (time constant
+   ``tau_v_s`` / ``tau_w_s``);
+4. the base's ground speed shows the inverted pendulum's non-minimum-phase response: to lean forward
+   the wheels first roll back, ``v = body - (nmp_zero_s / tau_v_s) (ref - body)`` (a right-half-plane
+   zero; the RMP user guide documents this backward roll before a forward step, and a forward surge
+   when stopping). Rotation has no such zero (yaw is not balanced);
+5. speed noise (additive plus proportional to the command) is added; the true pose integrates the
+   unicycle model (midpoint heading).
+
+Odometry is wheel-encoder dead reckoning with a per-episode systematic error (each wheel's diameter,
+and the effective wheelbase, differ from nominal; Borenstein & Feng 1996, "UMBmark", report these two as
+the dominant systematic odometry errors) plus random slip whose variance grows with the distance
+driven and, more steeply, with the angle turned (wheel scrub). The believed heading therefore drifts most
+on turns (the source: the robot "is highly sensitive to the accumulation of rotational dead reckoning
+error"). The robot observes only odometry; ``pose`` is the truth, for evaluation.
+
+Parameter sources (:class:`SegwayParams`): wheel separation 0.54 m (Segway RMP 200 spec); top speed
+about 3.6 m/s (RMP spec, 8 mph) — indoor positioning uses far less, so commands are bounded to
+v ∈ [-0.5, 1.0] m/s and ω ∈ [-1.5, 1.5] rad/s; encoders sampled at 30 Hz (the source). Lags,
+acceleration limits and noise levels are our estimates for a balancing base of this size (they are not
+published: the source treats the base as a black box).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from .features import positioning_features, wrap_angle
+from .goals import DEFAULT_GOAL_BOUNDS, sample_goals
+
+__all__ = [
+    "SegwayParams",
+    "SegwayState",
+    "SegwayConstants",
+    "SegwayEnv",
+    "segway_step",
+    "initial_state",
+    "NOISE_DIM",
+    "INIT_NOISE_DIM",
+]
+
+#: Standard normals consumed by one :func:`segway_step`: speed noise (v, ω), odometry slip (v, ω).
+NOISE_DIM = 4
+#: Standard normals consumed by :func:`initial_state`: start pose (x, y, θ), odometry errors (l, r, base).
+INIT_NOISE_DIM = 6
+
+
+@dataclass(frozen=True)
+class SegwayParams:
+    """Physical and task parameters of the simulated Segway RMP (units in the names).
+
+    >>> SegwayParams().wheel_separation_m
+    0.54
+    """
+
+    dt_s: float = 1.0 / 30.0  # encoders sampled at 30 Hz (source, section 3.1.1)
+    v_min_mps: float = -0.5  # reverse slowly
+    v_max_mps: float = 1.0  # RMP top speed ~3.6 m/s; indoor positioning far below
+    w_max_radps: float = 1.5
+    accel_max_mps2: float = 1.0  # translational acceleration limit of the balancing controller
+    alpha_max_radps2: float = 3.0  # rotational acceleration limit
+    tau_v_s: float = 0.2  # translational lag of the balancing base
+    nmp_zero_s: float = 0.2  # non-minimum-phase zero: backward roll before a forward step
+    tau_w_s: float = 0.1  # rotational lag
+    speed_noise_mps: float = 0.005  # additive speed noise (std per step)
+    speed_noise_frac: float = 0.02  # speed noise proportional to |commanded v|
+    turn_noise_radps: float = 0.01
+    turn_noise_frac: float = 0.03
+    wheel_separation_m: float = 0.54  # Segway RMP 200
+    wheel_diameter_error_std: float = 0.003  # per wheel, relative (per episode)
+    wheelbase_error_std: float = 0.02  # effective wheelbase, relative (per episode)
+    slip_var_m2_per_m: float = 1e-4  # translational slip variance per metre driven
+    slip_heading_var_per_m: float = 1e-5  # heading slip variance [rad²] per metre driven
+    slip_heading_var_per_rad: float = 1e-3  # heading slip (wheel scrub) variance [rad²] per radian turned
+    start_pos_std_m: float = 0.02  # true start pose around the origin (odometry starts at exactly 0)
+    start_heading_std_rad: float = 0.02
+    moving_speed_mps: float = 0.1  # an episode counts as "moving" once |v| exceeded this
+    stopped_speed_mps: float = 0.03  # ... and as stopped when |v| and |ω| stay below these
+    stopped_turn_radps: float = 0.06
+    stopped_steps: int = 5  # ... for this many consecutive steps
+    reward_heading_weight_m_per_rad: float = 0.5  # reward = -(e_xy + w·|e_θ|), true pose
+
+
+class SegwayConstants(NamedTuple):
+    """Tensors precomputed from :class:`SegwayParams` for :func:`segway_step` (float32, CPU)."""
+
+    dt_s: float
+    act_low: torch.Tensor  # [2]
+    act_high: torch.Tensor  # [2]
+    rate: torch.Tensor  # [2] max change of the reference per step
+    neg_rate: torch.Tensor  # [2]
+    lag: torch.Tensor  # [2] lerp weight of the first-order lag (exact discretisation)
+    nmp: torch.Tensor  # [2] lerp weight from body to ref giving the ground speed (≤ 0: opposite motion)
+    noise0: torch.Tensor  # [2]
+    noise1: torch.Tensor  # [2]
+    slip_var_t: torch.Tensor  # [2, 2] |vel| @ slip_var_t = slip variance of the odometry speeds
+    stop_thresh: torch.Tensor  # [2]
+    moving_speed_mps: float
+    stopped_steps: float
+    heading_weight: float
+    params: SegwayParams
+
+    @classmethod
+    def from_params(cls, p: SegwayParams) -> SegwayConstants:
+        dt = p.dt_s
+        t = lambda *v: torch.tensor(v, dtype=torch.float32)  # noqa: E731
+        # slip variance of a displacement is k·|distance|; as a speed (÷dt²) it is k·|speed|/dt.
+        slip = t([p.slip_var_m2_per_m, 0.0], [p.slip_heading_var_per_m, p.slip_heading_var_per_rad]) / dt
+        return cls(
+            dt_s=dt,
+            act_low=t(p.v_min_mps, -p.w_max_radps),
+            act_high=t(p.v_max_mps, p.w_max_radps),
+            rate=t(p.accel_max_mps2 * dt, p.alpha_max_radps2 * dt),
+            neg_rate=-t(p.accel_max_mps2 * dt, p.alpha_max_radps2 * dt),
+            lag=t(1.0 - math.exp(-dt / p.tau_v_s), 1.0 - math.exp(-dt / p.tau_w_s)),
+            nmp=t(-p.nmp_zero_s / p.tau_v_s, 0.0),
+            noise0=t(p.speed_noise_mps, p.turn_noise_radps),
+            noise1=t(p.speed_noise_frac, p.turn_noise_frac),
+            slip_var_t=slip.T.contiguous(),
+            stop_thresh=t(p.stopped_speed_mps, p.stopped_turn_radps),
+            moving_speed_mps=p.moving_speed_mps,
+            stopped_steps=float(p.stopped_steps),
+            heading_weight=p.reward_heading_weight_m_per_rad,
+            params=p,
+        )
+
+
+class SegwayState(NamedTuple):
+    """Full simulator state, leading dims ``[*batch]``."""
+
+    poses: torch.Tensor  # [*, 2, 3] row 0 true pose, row 1 odometry (x, y, θ), θ wrapped to (-π, π]
+    ref: torch.Tensor  # [*, 2] rate-limited command (v, ω)
+    body: torch.Tensor  # [*, 2] lagged speed of the base
+    vel: torch.Tensor  # [*, 2] true ground speeds (v, ω) over the last step
+    odom_gain: torch.Tensor  # [*, 2, 2] per-episode map true (v, ω) -> encoder-measured (v, ω)
+    goal: torch.Tensor  # [*, 3]
+    still: torch.Tensor  # [*] float, consecutive steps below the stop thresholds
+    moved: torch.Tensor  # [*] bool, has moved this episode
+    steps: torch.Tensor  # [*] int64, steps taken this episode
+
+    @property
+    def pose(self) -> torch.Tensor:
+        return self.poses[..., 0, :]
+
+    @property
+    def odom(self) -> torch.Tensor:
+        return self.poses[..., 1, :]
+
+
+def initial_state(goal: torch.Tensor, noise: torch.Tensor, c: SegwayConstants) -> SegwayState:
+    """Fresh episodes at the origin for goals ``[*batch, 3]``; ``noise`` ``[*batch, INIT_NOISE_DIM]``
+    standard normals (start pose; wheel-diameter and wheelbase errors).
+
+    >>> c = SegwayConstants.from_params(SegwayParams())
+    >>> s = initial_state(torch.tensor([[2.0, 0.0, 0.0]]), torch.zeros(1, INIT_NOISE_DIM), c)
+    >>> s.odom.tolist(), s.odom_gain[0].tolist()
+    ([[0.0, 0.0, 0.0]], [[1.0, 0.0], [0.0, 1.0]])
+    """
+    p = c.params
+    batch = goal.shape[:-1]
+    std = torch.tensor([p.start_pos_std_m, p.start_pos_std_m, p.start_heading_std_rad])
+    true0 = noise[..., :3] * std
+    poses = torch.stack([true0, torch.zeros_like(true0)], dim=-2)
+    # encoder gain 1/(1+ε) per wheel; true wheelbase L(1+ε_b) vs the nominal L odometry assumes.
+    g = 1.0 / (1.0 + p.wheel_diameter_error_std * noise[..., 3:5])  # [*, 2] (left, right)
+    gl, gr = g[..., 0], g[..., 1]
+    lt = p.wheel_separation_m * (1.0 + p.wheelbase_error_std * noise[..., 5])
+    l0 = p.wheel_separation_m
+    mean, half = (gl + gr) / 2, (gr - gl) / 2
+    odom_gain = torch.stack(
+        [torch.stack([mean, half * lt / 2], -1), torch.stack([2 * half / l0, mean * lt / l0], -1)], -2
+    )
+    zeros2 = goal.new_zeros((*batch, 2))
+    return SegwayState(
+        poses=poses,
+        ref=zeros2,
+        body=zeros2.clone(),
+        vel=zeros2.clone(),
+        odom_gain=odom_gain,
+        goal=goal.to(torch.float32),
+        still=goal.new_zeros(batch),
+        moved=torch.zeros(batch, dtype=torch.bool),
+        steps=torch.zeros(batch, dtype=torch.int64),
+    )
+
+
+def segway_step(
+    state: SegwayState,
+    action: torch.Tensor,
+    noise: torch.Tensor,
+    c: SegwayConstants,
+    max_steps: int,
+) -> tuple[SegwayState, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """One control period of every environment: the single dynamics function of this package.
+
+    ``action`` ``[*batch, 2]`` commanded (v, ω), clipped to the bounds; ``noise`` ``[*batch, NOISE_DIM]``
+    standard normals. Returns ``(state, observation [*,3] from odometry, reward [*], terminated [*],
+    truncated [*])``. Pure tensor code, no Python loop over the batch.
+
+    >>> c = SegwayConstants.from_params(SegwayParams(speed_noise_mps=0.0, speed_noise_frac=0.0))
+    >>> s = initial_state(torch.tensor([[2.0, 0.0, 0.0]]), torch.zeros(1, INIT_NOISE_DIM), c)
+    >>> s, obs, rew, term, trunc = segway_step(s, torch.tensor([[1.0, 0.0]]), torch.zeros(1, 4), c, 300)
+    >>> bool(s.vel[0, 0] < 0)  # the balancing base first rolls back
+    True
+    """
+    a = torch.clamp(action, c.act_low, c.act_high)
+    ref = state.ref + torch.clamp(a - state.ref, c.neg_rate, c.rate)
+    body = torch.lerp(state.body, ref, c.lag)
+    vel = torch.lerp(body, ref, c.nmp)
+    vel = torch.addcmul(vel, noise[..., :2], torch.addcmul(c.noise0, c.noise1, ref.abs()))
+    vel_abs = vel.abs()
+    vel_odom = (state.odom_gain * vel.unsqueeze(-2)).sum(-1)
+    vel_odom = torch.addcmul(vel_odom, noise[..., 2:4], torch.sqrt(vel_abs @ c.slip_var_t))
+    vels = torch.stack([vel, vel_odom], dim=-2)  # [*, 2 (true, odom), 2 (v, ω)]
+    dt = c.dt_s
+    theta = state.poses[..., 2]
+    w = vels[..., 1]
+    th_mid = torch.add(theta, w, alpha=0.5 * dt)
+    ds = vels[..., 0] * dt
+    dxy = ds.unsqueeze(-1) * torch.stack([torch.cos(th_mid), torch.sin(th_mid)], dim=-1)
+    new_theta = wrap_angle(torch.add(theta, w, alpha=dt))
+    poses = torch.cat([state.poses[..., :2] + dxy, new_theta.unsqueeze(-1)], dim=-1)
+
+    still = torch.where((vel_abs < c.stop_thresh).all(-1), state.still + 1.0, 0.0)
+    moved = state.moved | (vel_abs[..., 0] > c.moving_speed_mps)
+    steps = state.steps + 1
+    terminated = moved & (still >= c.stopped_steps)
+    truncated = steps >= max_steps
+
+    goal = state.goal
+    obs = positioning_features(poses[..., 1, :], goal)
+    err = goal - poses[..., 0, :]
+    reward = -(torch.hypot(err[..., 0], err[..., 1]) + c.heading_weight * wrap_angle(err[..., 2]).abs())
+    new = SegwayState(poses, ref, body, vel, state.odom_gain, goal, still, moved, steps)
+    return new, obs, reward, terminated, truncated
+
+
+def _where_state(mask: torch.Tensor, a: SegwayState, b: SegwayState) -> SegwayState:
+    """Per-environment select: ``a`` where ``mask [*batch]`` else ``b``."""
+    out = []
+    for x, y in zip(a, b):
+        m = mask.reshape(mask.shape + (1,) * (x.ndim - mask.ndim))
+        out.append(torch.where(m, x, y))
+    return SegwayState(*out)
+
+
+class SegwayEnv(EnvBase):
+    """Batched Segway RMP positioning environment (torchrl ``EnvBase``), any batch shape, CPU.
+
+    Keys: ``action [*, 2]`` (v [m/s], ω [rad/s]); ``observation [*, 3]`` the positioning features of the
+    odometry pose; ``pose`` (true x, y, θ), ``odom`` (believed), ``goal``, ``velocity`` (true v, ω);
+    ``reward [*, 1]`` = -(e_xy + 0.5 m/rad · |e_θ|) of the true pose; ``done`` / ``terminated`` (stopped
+    after moving) / ``truncated`` (``max_steps`` reached) ``[*, 1]``.
+
+    Goals: pass ``goal [*, 3]`` in the reset tensordict, else they are drawn from ``goal_bounds``. Partial
+    resets through ``"_reset"``. The environment owns a ``torch.Generator`` (``seed``).
+
+    >>> env = SegwayEnv(batch_size=[4], seed=0)
+    >>> td = env.rollout(5)
+    >>> td["next", "observation"].shape
+    torch.Size([4, 5, 3])
+    """
+
+    def __init__(
+        self,
+        batch_size: list[int] | tuple[int, ...] | torch.Size = (1,),
+        *,
+        seed: int | None = None,
+        params: SegwayParams = SegwayParams(),
+        max_steps: int = 450,
+        goal_bounds: torch.Tensor = DEFAULT_GOAL_BOUNDS,
+    ) -> None:
+        super().__init__(device="cpu", batch_size=torch.Size(batch_size))
+        self.params = params
+        self.consts = SegwayConstants.from_params(params)
+        self.max_steps = int(max_steps)
+        self.goal_bounds = torch.as_tensor(goal_bounds, dtype=torch.float32)
+        self.rng = torch.Generator()
+        if seed is None:
+            self.rng.seed()
+        else:
+            self.rng.manual_seed(seed)
+        self._state: SegwayState | None = None
+        self._make_specs()
+
+    def _make_specs(self) -> None:
+        bs = self.batch_size
+        c = self.consts
+        vec = lambda n: Unbounded(shape=(*bs, n), dtype=torch.float32)  # noqa: E731
+        self.observation_spec = Composite(
+            observation=vec(3), pose=vec(3), odom=vec(3), goal=vec(3), velocity=vec(2), shape=bs
+        )
+        self.action_spec = Bounded(
+            low=c.act_low.expand(*bs, 2), high=c.act_high.expand(*bs, 2), shape=(*bs, 2), dtype=torch.float32
+        )
+        self.reward_spec = Unbounded(shape=(*bs, 1), dtype=torch.float32)
+        self.done_spec = Composite(
+            done=Categorical(2, shape=(*bs, 1), dtype=torch.bool),
+            terminated=Categorical(2, shape=(*bs, 1), dtype=torch.bool),
+            truncated=Categorical(2, shape=(*bs, 1), dtype=torch.bool),
+            shape=bs,
+        )
+
+    @property
+    def state(self) -> SegwayState | None:
+        """The current simulator state (``None`` before the first reset)."""
+        return self._state
+
+    def _set_seed(self, seed: int | None) -> None:
+        if seed is None:
+            self.rng.seed()
+        else:
+            self.rng.manual_seed(seed)
+
+    def _outputs(
+        self, s: SegwayState, obs: torch.Tensor, reward: torch.Tensor, term: torch.Tensor, trunc: torch.Tensor
+    ) -> TensorDict:
+        return TensorDict(
+            {
+                "observation": obs,
+                "pose": s.poses[..., 0, :].clone(),
+                "odom": s.poses[..., 1, :].clone(),
+                "goal": s.goal,
+                "velocity": s.vel,
+                "reward": reward.unsqueeze(-1),
+                "terminated": term.unsqueeze(-1),
+                "truncated": trunc.unsqueeze(-1),
+                "done": (term | trunc).unsqueeze(-1),
+            },
+            batch_size=self.batch_size,
+        )
+
+    def _reset(self, tensordict: TensorDictBase | None, **kwargs) -> TensorDictBase:
+        bs = self.batch_size
+        goal = tensordict.get("goal", None) if tensordict is not None else None
+        if goal is None:
+            goal = sample_goals(bs, bounds=self.goal_bounds, generator=self.rng)
+        noise = torch.randn((*bs, INIT_NOISE_DIM), generator=self.rng)
+        fresh = initial_state(goal.to(torch.float32).expand(*bs, 3), noise, self.consts)
+        mask = tensordict.get("_reset", None) if tensordict is not None else None
+        if mask is not None and self._state is not None:
+            fresh = _where_state(mask.reshape(bs), fresh, self._state)
+        self._state = fresh
+        obs = positioning_features(fresh.odom, fresh.goal)
+        err = fresh.goal - fresh.pose
+        reward = -(torch.hypot(err[..., 0], err[..., 1]) + self.consts.heading_weight * wrap_angle(err[..., 2]).abs())
+        false = torch.zeros(bs, dtype=torch.bool)
+        out = self._outputs(fresh, obs, reward, false, false)
+        del out["reward"]
+        return out
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if self._state is None:
+            raise RuntimeError("SegwayEnv.step called before reset")
+        noise = torch.randn((*self.batch_size, 4), generator=self.rng)
+        self._state, obs, reward, term, trunc = segway_step(
+            self._state, tensordict.get("action"), noise, self.consts, self.max_steps
+        )
+        return self._outputs(self._state, obs, reward, term, trunc)
