@@ -151,7 +151,7 @@ def test_save_load_round_trip(tmp_path: Path) -> None:
     back = Dataset.load(tmp_path / "d")
     assert back.length.tolist() == ds.length.tolist()
     assert back.capacity >= ds.max_length
-    for key in ds.data.keys():
+    for key in ds.data.keys():  # noqa: SIM118 - iterating a TensorDict walks its batch dim
         assert torch.equal(back.view()[key], ds.view()[key]), key
     manifest = json.loads((tmp_path / "d" / "manifest.json").read_text())
     assert manifest["format"] == "aopi-torch.dataset" and manifest["version"] == 1
