@@ -25,7 +25,7 @@ twice, corrected by two operators), as a teacher giving two pieces of advice wou
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import torch
 from tensordict import TensorDict
@@ -41,14 +41,14 @@ except ImportError:  # pragma: no cover - the Dataset module is built in paralle
 
 __all__ = [
     "ADVICE_KEYS",
-    "make_advice",
-    "empty_advice",
     "cat_advice",
-    "validate_advice",
-    "segment_mask",
-    "final_pose_of",
-    "operator_context",
     "corrections",
+    "empty_advice",
+    "final_pose_of",
+    "make_advice",
+    "operator_context",
+    "segment_mask",
+    "validate_advice",
 ]
 
 _TIME_TOLERANCE_S = 1e-6
@@ -111,7 +111,7 @@ def validate_advice(
 
     ``operators=None`` skips the operator / param checks.
     """
-    missing = [k for k in ADVICE_KEYS if k not in advice.keys()]
+    missing = [k for k in ADVICE_KEYS if k not in advice.keys()]  # noqa: SIM118 — a TensorDict iterates over rows
     if missing:
         raise ValueError(f"advice lacks fields {missing}")
     if advice.batch_size[0] == 0:
@@ -165,7 +165,7 @@ def segment_mask(
     ...              position_time=tau).int().tolist()
     [[1, 1, 1, 0, 0, 0]]
     """
-    E, B, T = rollout.batch_size
+    E, B, _ = rollout.batch_size
     exp, goal = advice["exp"], advice["goal_idx"]
     time = rollout["time_s"].to(torch.float64)[exp, goal]  # [K, T]
     valid = rollout["valid"][exp, goal].to(torch.bool)
@@ -188,7 +188,7 @@ def segment_mask(
 def final_pose_of(rollout: TensorDict) -> torch.Tensor:
     """True pose after the last valid step, ``[E, B, 3]`` (``("next", "pose")`` at that step)."""
     try:
-        from .envs.rollout import final_pose  # noqa: PLC0415 — the env may be built later
+        from .envs.rollout import final_pose
 
         return final_pose(rollout)
     except ImportError:

@@ -24,8 +24,9 @@ Users register their own operator in one line::
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
-from typing import Callable, Literal, Sequence
+from typing import Literal
 
 import torch
 
@@ -33,14 +34,14 @@ from .envs.features import positioning_features
 from .registry import Registry
 
 __all__ = [
-    "Operator",
-    "OperatorContext",
     "OPERATORS",
     "POSITIONING",
-    "make_positioning_operators",
+    "Operator",
+    "OperatorContext",
     "apply_operators",
-    "default_action_bounds",
     "as_bounds",
+    "default_action_bounds",
+    "make_positioning_operators",
 ]
 
 OperatorKind = Literal["observation", "action"]
@@ -116,7 +117,7 @@ class Operator:
 
 
 # Action bounds of the Segway env, used when the caller gives none and SegwayParams is unavailable.
-_FALLBACK_BOUNDS = ((-0.5, 1.0), (-1.0, 1.0))
+_FALLBACK_BOUNDS = ((-0.5, 1.0), (-1.5, 1.5))
 
 
 def as_bounds(bounds: object) -> torch.Tensor:
@@ -130,7 +131,7 @@ def as_bounds(bounds: object) -> torch.Tensor:
     """
     if bounds is None:
         return default_action_bounds()
-    if isinstance(bounds, torch.Tensor) or isinstance(bounds, (list, tuple)):
+    if isinstance(bounds, (torch.Tensor, list, tuple)):
         t = torch.as_tensor(bounds, dtype=torch.float32)
         if t.shape != (2, 2):
             raise ValueError(f"action bounds must be [[v_min, v_max], [w_min, w_max]], got shape {tuple(t.shape)}")
@@ -142,18 +143,18 @@ def as_bounds(bounds: object) -> torch.Tensor:
 
 
 def _bounds_from_params(p: object) -> torch.Tensor | None:
-    get = lambda *names: next((getattr(p, n) for n in names if hasattr(p, n)), None)  # noqa: E731
+    get = lambda *names: next((getattr(p, n) for n in names if hasattr(p, n)), None)
     low, high = get("action_low"), get("action_high")
     if low is not None and high is not None:
         low = torch.as_tensor(low, dtype=torch.float32).reshape(2)
         high = torch.as_tensor(high, dtype=torch.float32).reshape(2)
         return torch.stack([low, high], dim=-1)
     v_max = get("v_max", "max_v", "max_speed", "v_max_mps", "max_v_mps")
-    w_max = get("omega_max", "max_omega", "w_max", "max_turn_rate", "omega_max_rps", "max_omega_rps")
+    w_max = get("omega_max", "max_omega", "w_max", "w_max_radps", "omega_max_radps", "max_omega_radps")
     if v_max is None or w_max is None:
         return None
     v_min = get("v_min", "min_v", "v_min_mps", "min_v_mps")
-    w_min = get("omega_min", "min_omega", "w_min", "omega_min_rps")
+    w_min = get("omega_min", "min_omega", "w_min", "w_min_radps", "omega_min_radps")
     v_min = -float(v_max) if v_min is None else float(v_min)
     w_min = -float(w_max) if w_min is None else float(w_min)
     return torch.tensor([[v_min, float(v_max)], [w_min, float(w_max)]], dtype=torch.float32)
@@ -162,13 +163,13 @@ def _bounds_from_params(p: object) -> torch.Tensor | None:
 def default_action_bounds() -> torch.Tensor:
     """The env's action bounds (from ``SegwayParams()`` when available), ``[2, 2]``."""
     try:
-        from .envs.segway import SegwayParams  # noqa: PLC0415 — the env may be built later
+        from .envs.segway import SegwayParams
 
         b = _bounds_from_params(SegwayParams())
         if b is not None:
             return b
-    except Exception:  # pragma: no cover - env missing or incompatible
-        pass
+    except (ImportError, TypeError, AttributeError):  # pragma: no cover - env missing or incompatible
+        return torch.tensor(_FALLBACK_BOUNDS, dtype=torch.float32)
     return torch.tensor(_FALLBACK_BOUNDS, dtype=torch.float32)
 
 

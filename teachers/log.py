@@ -15,15 +15,16 @@ from __future__ import annotations
 
 import hashlib
 import json
+from collections.abc import Iterator, Sequence
 from pathlib import Path
-from typing import Any, Iterator, Sequence
+from typing import Any
 
 import torch
 from tensordict import TensorDict
 
 from aopi_torch.operators import POSITIONING, Operator
 
-__all__ = ["AdviceLog", "LOG_FORMAT", "LOG_VERSION", "execution_fingerprint", "read_advice_log"]
+__all__ = ["LOG_FORMAT", "LOG_VERSION", "AdviceLog", "execution_fingerprint", "read_advice_log"]
 
 LOG_FORMAT = "aopi-advice-log"
 LOG_VERSION = 1

@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import torch
 from tensordict import TensorDict
@@ -103,7 +104,7 @@ class RecordedTeacher:
 
 def _load_demonstrations(path: str | Path) -> list[TensorDict]:
     try:
-        from . import demo_files  # noqa: PLC0415 — written by the env engineer
+        from . import demo_files
     except ImportError as err:
         raise ValueError(f"cannot load demonstrations from {path}: no teachers.demo_files module") from err
     for name in ("load_demonstrations", "load_demos", "load"):

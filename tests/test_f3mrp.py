@@ -7,9 +7,15 @@ import torch
 from tensordict import TensorDict
 
 from aopi_torch import Dataset, Source
-from aopi_torch.f3mrp import corrections, empty_advice, make_advice, segment_mask, validate_advice
+from aopi_torch.f3mrp import (
+    corrections,
+    empty_advice,
+    make_advice,
+    operator_context,
+    segment_mask,
+    validate_advice,
+)
 from aopi_torch.operators import POSITIONING, apply_operators
-from aopi_torch.f3mrp import operator_context
 
 DT = 1.0 / 30.0
 
@@ -77,16 +83,16 @@ def test_segment_on_a_60hz_position_trace():
 
 
 def test_validation_refuses_bad_advice():
-    kw = dict(num_experiments=2, num_goals=3, trace_length=12)
+    kw = {"num_experiments": 2, "num_goals": 3, "trace_length": 12}
     validate_advice(make_advice(exp=1, goal_idx=2, operator=3, param=1, start=0, stop=12), **kw)
     validate_advice(empty_advice(), **kw)
     cases = [
-        (dict(exp=2, goal_idx=0, operator=1, start=0, stop=1), "exp=2"),
-        (dict(exp=0, goal_idx=-1, operator=1, start=0, stop=1), "goal_idx=-1"),
-        (dict(exp=0, goal_idx=0, operator=9, start=0, stop=1), "operator=9"),
-        (dict(exp=0, goal_idx=0, operator=1, param=1, start=0, stop=1), "param=1"),
-        (dict(exp=0, goal_idx=0, operator=1, start=4, stop=4), "start=4"),
-        (dict(exp=0, goal_idx=0, operator=1, start=0, stop=13), "stop=13"),
+        ({"exp": 2, "goal_idx": 0, "operator": 1, "start": 0, "stop": 1}, "exp=2"),
+        ({"exp": 0, "goal_idx": -1, "operator": 1, "start": 0, "stop": 1}, "goal_idx=-1"),
+        ({"exp": 0, "goal_idx": 0, "operator": 9, "start": 0, "stop": 1}, "operator=9"),
+        ({"exp": 0, "goal_idx": 0, "operator": 1, "param": 1, "start": 0, "stop": 1}, "param=1"),
+        ({"exp": 0, "goal_idx": 0, "operator": 1, "start": 4, "stop": 4}, "start=4"),
+        ({"exp": 0, "goal_idx": 0, "operator": 1, "start": 0, "stop": 13}, "stop=13"),
     ]
     for fields, msg in cases:
         with pytest.raises(ValueError, match=msg):

@@ -6,8 +6,8 @@ import math
 
 import pytest
 import torch
-
 from aopi_torch.envs import positioning_features
+
 from aopi_torch.operators import (
     OPERATORS,
     POSITIONING,

@@ -1,0 +1,237 @@
+"""`ScriptedTeacher`: an advisor that watches the true ground path and speaks only operator language.
+
+For every execution of a rollout ``[E, B, T]`` it asks what a good controller would have done along
+the path the robot truly took (``demonstrator.ideal_action(pose_t, goal)``), then scores every
+candidate ``(segment, operator, param)``: a grid of segments (all windows between ``num_edges + 1``
+evenly spaced edges of the execution's valid steps) times every action operator and parameter of the
+operator set. The score of a candidate is how much closer the corrected actions are to the good
+controller's over the segment,
+
+    gain = Σ_{t ∈ Φ} ‖(a_t − a*_t) / s‖² − ‖(op(a)_t − a*_t) / s‖²,
+
+with ``s`` the half-range of the action bounds (so v and ω weigh alike). "Reset goal" (operator 0)
+is scored the same way against the good controller for the pose actually reached,
+``a°_t = ideal_action(pose_t, final_pose)``: ``gain_0 = reset_goal_weight · Σ_Φ ‖(a_t − a*_t)/s‖² −
+‖(a_t − a°_t)/s‖²`` — the execution was poor for its goal but a good one for where it ended — and only
+for executions that ended outside the success region of their goal. The best candidate is given when
+its gain is at least ``min_gain`` (absolute) and at least ``min_relative_gain`` of the execution's
+total squared error; otherwise the execution gets no advice. It never hands the learner actions.
+
+A human is emulated by ``error_rate``: with that probability an execution's advice names a wrong
+operator / parameter (uniform over the other choices) and has its segment edges jittered by up to
+``edge_jitter`` of the execution length. All scoring is tensor ops over (E, B, segments, T); the only
+Python loop is over the operator set.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any, Protocol
+
+import torch
+from aopi_torch.envs import wrap_angle
+from tensordict import TensorDict
+
+from aopi_torch.f3mrp import empty_advice, final_pose_of, make_advice
+from aopi_torch.operators import POSITIONING, Operator, OperatorContext, as_bounds
+
+from .log import AdviceLog
+
+__all__ = ["ScriptedTeacher", "candidate_segments"]
+
+
+class _Demonstrator(Protocol):
+    def ideal_action(self, pose: torch.Tensor, goal: torch.Tensor) -> torch.Tensor: ...
+
+    def demonstrate(self, goals: torch.Tensor) -> TensorDict: ...
+
+
+def candidate_segments(length: torch.Tensor, num_edges: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """All windows between ``num_edges + 1`` evenly spaced edges of each execution's valid steps.
+
+    length: [...] valid steps per execution. Returns ``start, stop`` [..., S] with
+    ``S = num_edges (num_edges + 1) / 2``; windows that collapse (short executions) have start ≥ stop.
+
+    >>> start, stop = candidate_segments(torch.tensor([8]), 2)
+    >>> start.tolist(), stop.tolist()
+    ([[0, 0, 4]], [[4, 8, 8]])
+    """
+    q = torch.linspace(0.0, 1.0, num_edges + 1, dtype=torch.float64)
+    i, j = torch.triu_indices(num_edges + 1, num_edges + 1, offset=1)
+    edges = torch.floor(q * length[..., None].to(torch.float64)).to(torch.int64)  # [..., num_edges+1]
+    edges[..., -1] = length
+    return edges[..., i], edges[..., j]
+
+
+class ScriptedTeacher:
+    """The scripted advisor (and, through its demonstrator, the scripted demonstrator).
+
+    demonstrator: has ``ideal_action(pose [...,3], goal [...,3]) -> [...,2]`` and ``demonstrate(goals)``;
+    operators: the operator set (Table 1 by default); bounds: action bounds (default: the env's);
+    log: an ``AdviceLog`` every advice is written to.
+
+    >>> class Go:  # a toy good controller: drive at 0.5 m/s, no turning
+    ...     def ideal_action(self, pose, goal):
+    ...         return torch.stack([torch.full(pose.shape[:-1], 0.5), torch.zeros(pose.shape[:-1])], -1)
+    >>> T = 30
+    >>> ro = TensorDict({"observation": torch.zeros(1, 1, T, 3),
+    ...     "action": torch.tensor([0.5, 0.4]).expand(1, 1, T, 2),  # it turned where it should not
+    ...     "pose": torch.zeros(1, 1, T, 3), "odom": torch.zeros(1, 1, T, 3), "goal": torch.zeros(1, 1, T, 3),
+    ...     "valid": torch.ones(1, 1, T, dtype=torch.bool)}, batch_size=[1, 1, T])
+    >>> adv = ScriptedTeacher(demonstrator=Go(), seed=0).advise(ro, run=0)
+    >>> adv["operator"].tolist(), adv["start"].tolist(), adv["stop"].tolist()  # no turning, whole path
+    ([1], [0], [30])
+    """
+
+    def __init__(
+        self,
+        *,
+        demonstrator: _Demonstrator,
+        error_rate: float = 0.0,
+        edge_jitter: float = 0.15,
+        seed: int = 0,
+        operators: Sequence[Operator] = POSITIONING,
+        bounds: object = None,
+        num_edges: int = 8,
+        min_gain: float = 0.05,
+        min_relative_gain: float = 0.05,
+        reset_goal_weight: float = 0.5,
+        success_xy_m: float = 1.0,
+        success_theta_rad: float = math.pi / 2,
+        log: AdviceLog | None = None,
+    ) -> None:
+        if not 0.0 <= error_rate <= 1.0:
+            raise ValueError(f"error_rate must be in [0, 1], got {error_rate}")
+        self.demonstrator = demonstrator
+        self.error_rate = float(error_rate)
+        self.edge_jitter = float(edge_jitter)
+        self.operators = tuple(operators)
+        self.bounds = as_bounds(bounds)
+        self.num_edges = int(num_edges)
+        self.min_gain = float(min_gain)
+        self.min_relative_gain = float(min_relative_gain)
+        self.reset_goal_weight = float(reset_goal_weight)
+        self.success_xy_m = float(success_xy_m)
+        self.success_theta_rad = float(success_theta_rad)
+        self.log = log
+        self.generator = torch.Generator().manual_seed(int(seed))
+        # the (operator, param) choices, in operator order
+        self._choices = [(i, p) for i, op in enumerate(self.operators) for p in range(op.num_params)]
+
+    # ---- Teacher protocol ----------------------------------------------------------------------
+
+    def demonstrate(self, goals: torch.Tensor) -> TensorDict:
+        """Demonstrations to ``goals [E, B, 3]``, delegated to the demonstrator."""
+        return self.demonstrator.demonstrate(goals)
+
+    def advise(self, rollout: TensorDict, *, run: int) -> TensorDict:
+        """At most one advice per execution of ``rollout [E, B, T]`` (``Advice [K]``, K ≤ E·B)."""
+        gain, start, stop, total = self.score(rollout)  # [E,B,S,C], [E,B,S] ×2, [E,B]
+        E, B, S, C = gain.shape
+        flat = gain.reshape(E, B, S * C)
+        best, arg = flat.max(-1)
+        seg, choice = arg // C, arg % C
+        give = torch.isfinite(best) & (best >= self.min_gain) & (best >= self.min_relative_gain * total)
+        if not bool(give.any()):
+            return empty_advice()
+        exp, goal = give.nonzero(as_tuple=True)
+        seg, choice = seg[exp, goal], choice[exp, goal]
+        st, sp = start[exp, goal, seg], stop[exp, goal, seg]
+        if self.error_rate > 0.0:
+            length = rollout["valid"][exp, goal].sum(-1)
+            choice, st, sp = self._human_errors(choice, st, sp, length)
+        table = torch.tensor(self._choices, dtype=torch.int64)  # [C, 2]
+        advice = make_advice(exp=exp, goal_idx=goal, operator=table[choice, 0], param=table[choice, 1],
+                             start=st, stop=sp)
+        if self.log is not None:
+            self.log.write(rollout, advice, run=run)
+        return advice
+
+    # ---- scoring -------------------------------------------------------------------------------
+
+    def score(self, rollout: TensorDict) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Gain of every candidate: ``gain [E, B, S, C]`` (−inf where not allowed), ``start, stop
+        [E, B, S]`` and each execution's total squared action error ``[E, B]``. C indexes
+        ``self._choices`` (every operator × param)."""
+        E, B, T = rollout.batch_size
+        valid = rollout["valid"].to(torch.bool)
+        length = valid.sum(-1)  # [E, B]
+        pose, act = rollout["pose"], rollout["action"]
+        goal = rollout["goal"]
+        goal = goal if goal.dim() == 4 else goal[:, :, None].expand(E, B, T, 3)
+        bounds = self.bounds.to(act.dtype)
+        scale = (bounds[:, 1] - bounds[:, 0]) / 2  # [2]
+        ideal = self.demonstrator.ideal_action(pose, goal).to(act.dtype)  # [E, B, T, 2]
+
+        def sq_err(a: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+            return (((a - target) / scale) ** 2).sum(-1)
+
+        base_err = sq_err(act, ideal) * valid  # [E, B, T]
+        total = base_err.sum(-1)
+
+        start, stop = candidate_segments(length, self.num_edges)  # [E, B, S]
+        S = start.shape[-1]
+        t = torch.arange(T)
+        seg = (t >= start[..., None]) & (t < stop[..., None]) & valid[:, :, None]  # [E, B, S, T]
+        seg_ok = stop > start
+        K = E * B * S
+
+        def rep(x: torch.Tensor) -> torch.Tensor:  # [E, B, T, ...] → [E·B·S, T, ...]
+            return x[:, :, None].expand(E, B, S, *x.shape[2:]).reshape(K, *x.shape[2:])
+
+        fp = final_pose_of(rollout)  # [E, B, 3]
+        base_ctx = OperatorContext(
+            observation=rep(rollout["observation"]), action=rep(act), mask=seg.reshape(K, T),
+            param=torch.zeros(K, dtype=torch.int64), odom=rep(rollout["odom"]), pose=rep(pose),
+            final_pose=fp[:, :, None].expand(E, B, S, 3).reshape(K, 3),
+            goal=goal[:, :, 0][:, :, None].expand(E, B, S, 3).reshape(K, 3), bounds=bounds,
+        )
+        base_seg_err = (base_err[:, :, None] * seg).sum(-1)  # [E, B, S]
+
+        gains = torch.full((E, B, S, len(self._choices)), -math.inf, dtype=act.dtype)
+        far = self._failed(fp, goal[:, :, 0])  # [E, B]
+        for c, (i, p) in enumerate(self._choices):  # a loop over the operator set only
+            op = self.operators[i]
+            if op.kind == "action":
+                ctx = OperatorContext(**{**base_ctx.__dict__, "param": torch.full((K,), p, dtype=torch.int64)})
+                _, new_act = op(ctx)
+                new_err = (sq_err(new_act.reshape(E, B, S, T, 2), ideal[:, :, None]) * seg).sum(-1)
+                g = base_seg_err - new_err
+                gains[..., c] = torch.where(seg_ok, g, -math.inf)
+            elif op.name == "reset_goal":
+                fp_t = fp[:, :, None].expand(E, B, T, 3)
+                relabel_err = sq_err(act, self.demonstrator.ideal_action(pose, fp_t).to(act.dtype)) * valid
+                g = self.reset_goal_weight * base_seg_err - (relabel_err[:, :, None] * seg).sum(-1)
+                gains[..., c] = torch.where(seg_ok & far[..., None], g, -math.inf)
+            # other observation operators have no scoring rule here: never chosen
+        return gains, start, stop, total
+
+    def _failed(self, final_pose: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        e_xy = (final_pose[..., :2] - goal[..., :2]).norm(dim=-1)
+        e_th = wrap_angle(final_pose[..., 2] - goal[..., 2]).abs()
+        return (e_xy >= self.success_xy_m) | (e_th >= self.success_theta_rad)
+
+    def _human_errors(
+        self, choice: torch.Tensor, start: torch.Tensor, stop: torch.Tensor, length: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """With probability error_rate: a wrong (operator, param) and jittered segment edges."""
+        g, K, C = self.generator, choice.shape[0], len(self._choices)
+        wrong = torch.rand(K, generator=g) < self.error_rate
+        other = (choice + torch.randint(1, max(C, 2), (K,), generator=g)) % C  # uniform over the others
+        choice = torch.where(wrong & (C > 1), other, choice)
+        reach = torch.round(self.edge_jitter * length.to(torch.float32)).to(torch.int64)
+        u = torch.rand(K, 2, generator=g) * 2 - 1
+        shift = torch.round(u * reach[:, None]).to(torch.int64) * wrong[:, None]
+        new_start = (start + shift[:, 0]).clamp(min=0)
+        new_start = torch.minimum(new_start, length - 1)
+        new_stop = torch.maximum(stop + shift[:, 1], new_start + 1).clamp(max=length)
+        return choice, new_start, new_stop
+
+    def state(self) -> dict[str, Any]:
+        """The advisor's settings (for a run's config record)."""
+        return {
+            "error_rate": self.error_rate, "edge_jitter": self.edge_jitter, "num_edges": self.num_edges,
+            "min_gain": self.min_gain, "min_relative_gain": self.min_relative_gain,
+            "reset_goal_weight": self.reset_goal_weight, "operators": [op.name for op in self.operators],
+        }

@@ -1,0 +1,168 @@
+"""Teachers: the scripted advisor's choices, its human errors, the advice log and its replay."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+import torch
+from aopi_torch.envs import positioning_features
+from aopi_torch.teachers import AdviceLog, RecordedTeacher, ScriptedTeacher, Teacher
+from tensordict import TensorDict
+from test_f3mrp import synthetic_rollout
+
+from aopi_torch import Dataset
+from aopi_torch.f3mrp import corrections, final_pose_of
+
+BOUNDS = [[-0.5, 1.0], [-1.5, 1.5]]
+
+
+class ProportionalController:
+    """A stand-in good controller: v ∝ distance, ω ∝ bearing (clipped to the bounds)."""
+
+    def ideal_action(self, pose: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        z = positioning_features(pose, goal)
+        v = (0.8 * z[..., 0].sqrt()).clamp(-0.5, 1.0)
+        w = (1.2 * z[..., 1]).clamp(-1.5, 1.5)
+        return torch.stack([v, w], -1)
+
+    def demonstrate(self, goals: torch.Tensor) -> TensorDict:
+        return synthetic_rollout(goals.shape[0], goals.shape[1], 6, seed=int(goals.sum() * 1000) % 997)
+
+
+def execution(actions: torch.Tensor, goal=(3.0, 0.0, 0.0)) -> TensorDict:
+    """One execution [1, 1, T] driving straight along x with the given actions [T, 2]."""
+    T = actions.shape[0]
+    x = torch.arange(T + 1, dtype=torch.float32) * 0.02
+    pose = torch.stack([x, torch.zeros(T + 1), torch.zeros(T + 1)], -1)[None, None]
+    g = torch.tensor(goal).expand(1, 1, T, 3)
+    return TensorDict({
+        "observation": positioning_features(pose[:, :, :T], g), "action": actions[None, None].clone(),
+        "pose": pose[:, :, :T], "odom": pose[:, :, :T].clone(), "goal": g.clone(),
+        "time_s": (torch.arange(T) / 30.0).expand(1, 1, T).clone(), "valid": torch.ones(1, 1, T, dtype=torch.bool),
+        "next": TensorDict({"pose": pose[:, :, 1:]}, batch_size=[1, 1, T]),
+    }, batch_size=[1, 1, T])
+
+
+def advisor(**kw) -> ScriptedTeacher:
+    return ScriptedTeacher(demonstrator=ProportionalController(), bounds=BOUNDS, seed=0, **kw)
+
+
+def test_teachers_follow_the_protocol():
+    assert isinstance(advisor(), Teacher)
+    assert isinstance(RecordedTeacher(None), Teacher)
+
+
+def test_advisor_finds_the_segment_that_drove_too_slowly():
+    ro = execution(torch.zeros(40, 2), goal=(1.0, 0.0, 0.0))  # v* = 0.8 · distance, never clipped
+    ideal = ProportionalController().ideal_action(ro["pose"], ro["goal"])[0, 0]
+    act = ideal.clone()
+    act[20:, 0] = ideal[20:, 0] / 1.25  # the second half drove 20 % too slowly
+    ro["action"] = act[None, None]
+    adv = advisor().advise(ro, run=0)
+    assert adv["operator"].tolist() == [5] and adv["param"].tolist() == [1]  # smooth transl. speed, inc
+    assert (adv["start"].item(), adv["stop"].item()) == (20, 40)
+
+
+def test_advisor_leaves_a_good_execution_alone():
+    ro = execution(torch.zeros(40, 2))
+    ro["action"] = ProportionalController().ideal_action(ro["pose"], ro["goal"])
+    assert advisor().advise(ro, run=0).batch_size[0] == 0
+
+
+def test_advisor_resets_the_goal_when_the_path_suits_the_pose_reached():
+    ro = execution(torch.zeros(40, 2), goal=(0.5, 2.5, math.pi))
+    fp = final_pose_of(ro)[:, :, None].expand(1, 1, 40, 3)
+    ro["action"] = ProportionalController().ideal_action(ro["pose"], fp)  # good for where it ended
+    adv = advisor().advise(ro, run=0)
+    assert adv["operator"].tolist() == [0] and (adv["start"].item(), adv["stop"].item()) == (0, 40)
+
+
+def test_advice_is_batched_over_executions():
+    ro = synthetic_rollout(E=2, B=3, T=24, lengths=[[24, 17, 9], [24, 20, 13]], seed=5)
+    adv = advisor().advise(ro, run=0)
+    assert adv.batch_size[0] >= 4
+    for k in range(adv.batch_size[0]):
+        e, b = int(adv["exp"][k]), int(adv["goal_idx"][k])
+        one = advisor().advise(ro[e:e + 1, b:b + 1], run=0)
+        assert [one[f].item() for f in ("operator", "param", "start", "stop")] == [
+            adv[f][k].item() for f in ("operator", "param", "start", "stop")]
+
+
+def test_error_rate_names_wrong_operators_reproducibly():
+    ro = synthetic_rollout(E=2, B=3, T=24, seed=5)
+    right = advisor().advise(ro, run=0)
+    wrong = advisor(error_rate=1.0, edge_jitter=0.3).advise(ro, run=0)
+    again = advisor(error_rate=1.0, edge_jitter=0.3).advise(ro, run=0)
+    assert torch.equal(right["exp"] * 3 + right["goal_idx"], wrong["exp"] * 3 + wrong["goal_idx"])
+    pairs_right = list(zip(right["operator"].tolist(), right["param"].tolist()))
+    pairs_wrong = list(zip(wrong["operator"].tolist(), wrong["param"].tolist()))
+    assert all(a != b for a, b in zip(pairs_right, pairs_wrong))
+    assert all((wrong[k] == again[k]).all() for k in wrong.keys())  # noqa: SIM118
+    assert bool((wrong["start"] >= 0).all() and (wrong["start"] < wrong["stop"]).all())
+    assert bool((wrong["stop"] <= 24).all())
+    with pytest.raises(ValueError, match="error_rate"):
+        advisor(error_rate=1.5)
+
+
+def test_scripted_log_replayed_by_recorded_teacher_gives_identical_datasets(tmp_path):
+    path = tmp_path / "advice.jsonl"
+    rollouts = [synthetic_rollout(E=2, B=3, T=24, seed=s) for s in (1, 2)]
+    scripted = advisor(error_rate=0.3, log=AdviceLog(path))
+    ds_live, ds_replay = Dataset(2), Dataset(2)
+    given = []
+    for run, ro in enumerate(rollouts):
+        adv = scripted.advise(ro, run=run)
+        given.append(adv)
+        ds_live.append(**corrections(ro, adv, run=run))
+    lines = path.read_text().splitlines()
+    assert json.loads(lines[0]) == {"format": "aopi-advice-log", "version": 1}
+    assert len(lines) == 1 + sum(a.batch_size[0] for a in given)
+    rec = json.loads(lines[1])
+    assert {"run", "exp", "goal_idx", "start", "stop", "operator", "operator_name", "param", "param_name",
+            "fingerprint"} <= rec.keys()
+    recorded = RecordedTeacher(path)
+    for run, ro in enumerate(rollouts):
+        adv = recorded.advise(ro, run=run)
+        assert all(torch.equal(adv[k], given[run][k]) for k in given[run].keys())  # noqa: SIM118
+        ds_replay.append(**corrections(ro, adv, run=run))
+    assert torch.equal(ds_live.length, ds_replay.length) and int(ds_live.length.sum()) > 0
+    live, replay = ds_live.view(), ds_replay.view()
+    assert all(torch.equal(live[k], replay[k]) for k in live.keys())  # noqa: SIM118
+    assert recorded.advise(rollouts[0], run=5).batch_size[0] == 0  # a run without advice
+
+
+def test_a_tampered_log_or_another_execution_is_refused(tmp_path):
+    path = tmp_path / "advice.jsonl"
+    ro = synthetic_rollout(E=1, B=2, T=24, seed=4)
+    advisor(log=AdviceLog(path)).advise(ro, run=0)
+    other = ro.clone()
+    other["action"][0, :, 3, 0] += 1e-3
+    with pytest.raises(ValueError, match="fingerprint .* does not match"):
+        RecordedTeacher(path).advise(other, run=0)
+    lines = path.read_text().splitlines()
+    rec = json.loads(lines[1])
+    rec["operator_name"] = "no_translation" if rec["operator_name"] != "no_translation" else "no_turning"
+    (tmp_path / "renamed.jsonl").write_text("\n".join([lines[0], json.dumps(rec)]) + "\n")
+    with pytest.raises(ValueError, match="in the log"):
+        RecordedTeacher(tmp_path / "renamed.jsonl").advise(ro, run=0)
+    (tmp_path / "headless.jsonl").write_text("\n".join(lines[1:]) + "\n")
+    with pytest.raises(ValueError, match="not an aopi-advice-log"):
+        RecordedTeacher(tmp_path / "headless.jsonl")
+    rec = json.loads(lines[1])
+    rec["goal_idx"] = 5
+    (tmp_path / "elsewhere.jsonl").write_text("\n".join([lines[0], json.dumps(rec)]) + "\n")
+    with pytest.raises(ValueError, match="not in this rollout"):
+        RecordedTeacher(tmp_path / "elsewhere.jsonl").advise(ro, run=0)
+
+
+def test_recorded_demonstrations_replay_in_order():
+    demos = [synthetic_rollout(E=1, B=2, T=6, seed=s) for s in (7, 8)]
+    teacher = RecordedTeacher(None, demonstrations=demos)
+    assert teacher.demonstrate(demos[0]["goal"][:, :, 0]) is demos[0]
+    with pytest.raises(ValueError, match="other goals"):
+        teacher.demonstrate(demos[0]["goal"][:, :, 0])
+    assert teacher.demonstrate(demos[1]["goal"][:, :, 0]) is demos[1]
+    with pytest.raises(ValueError, match="no recorded demonstration left"):
+        teacher.demonstrate(demos[1]["goal"][:, :, 0])
