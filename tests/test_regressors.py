@@ -177,3 +177,25 @@ def test_fit_inputs_zeroes_padding_and_checks_counts() -> None:
         fit_inputs(obs, act, lengths=torch.tensor([1, 1]), mask=torch.ones(2, 3, dtype=torch.bool))
     with pytest.raises(ValueError):
         fit_inputs(obs[0], act[0], lengths=torch.tensor([1]))
+
+
+# ---------------------------------------------------------------------- aopi fit-demo
+def test_fit_demo_prints_the_regressors_loo_error(capsys: pytest.CaptureFixture[str]) -> None:
+    from aopi_torch.cli import main
+    from aopi_torch.regressors.synthetic import positioning_like_data
+
+    assert main(["fit-demo", "--regressor", "knn", "--n", "120", "--seed", "4"]) == 0
+    out = capsys.readouterr().out
+    obs, act = positioning_like_data(120, generator=torch.Generator().manual_seed(4), noise=0.05)
+    expected = KNNRegressor().fit(obs, act).loocv_mse
+    assert f"leave_one_out {expected:.5f}" in out
+    baseline = float(act.var(dim=0, unbiased=False).mean()) * (120 / 119) ** 2
+    assert f"baseline  LOO-MSE {baseline:.5f}" in out
+
+
+def test_fit_demo_unknown_regressor_fails_clearly(capsys: pytest.CaptureFixture[str]) -> None:
+    from aopi_torch.cli import main
+
+    assert main(["fit-demo", "--regressor", "no-such", "--n", "50"]) == 1
+    err = capsys.readouterr().err
+    assert "regressor 'no-such' is not registered" in err and "knn" in err
