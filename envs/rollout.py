@@ -217,7 +217,7 @@ def rollout(
     >>> goals = torch.tensor([[2.0, 0.5, 0.0], [1.5, -0.5, 0.3]])
     >>> td = rollout(env, lambda obs: torch.stack([0.5 * obs[..., 0].sqrt(), obs[..., 1]], -1), goals, seed=1)
     >>> td["pose"].shape[:2], td["valid"].dtype
-    (torch.Size([2, 1000]), torch.bool)
+    (torch.Size([2, 224]), torch.bool)
     """
     if isinstance(env, SegwayEnv):
         consts, default_steps, env_rng = env.consts, env.max_steps, env.rng

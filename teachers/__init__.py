@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 from .base import Teacher
+from .demo_files import load_demonstrations, save_demonstrations
+from .demonstrator import Demonstrator, DemonstratorParams
 from .log import AdviceLog, execution_fingerprint, read_advice_log
 from .recorded import RecordedTeacher
 from .scripted import ScriptedTeacher
 
 __all__: list[str] = []
 __all__ += ["Teacher", "AdviceLog", "execution_fingerprint", "read_advice_log", "RecordedTeacher", "ScriptedTeacher"]
+__all__ += ["Demonstrator", "DemonstratorParams", "load_demonstrations", "save_demonstrations"]
