@@ -122,6 +122,19 @@ class RegressorContract:
             1 + ref_report.loocv_mse
         )
 
+    def test_masked_rows_anywhere_change_nothing(self) -> None:
+        obs, act = smooth_data(self.n, seed=18)
+        keep = torch.arange(self.n) % 4 != 2
+        obs_g, act_g = obs.clone(), act.clone()
+        obs_g[~keep], act_g[~keep] = 1e3, -1e3  # garbage in the rows the mask drops
+        queries = self._queries(8, seed=19)
+        ref = self.make_regressor()
+        ref_report = ref.fit(obs[keep], act[keep])
+        reg = self.make_regressor()
+        report = reg.fit(obs_g, act_g, mask=keep)
+        self._close(reg.predict(queries), ref.predict(queries), self.padding_atol)
+        assert abs(report.loocv_mse - ref_report.loocv_mse) <= self.padding_atol * (1 + ref_report.loocv_mse)
+
     def test_mask_lengths_and_dataset_inputs_agree(self) -> None:
         obs, act = smooth_data(self.n, seed=6, e=2)
         lengths = torch.tensor([self.n, self.n - 9])

@@ -22,15 +22,16 @@ __all__ = ["MLPRegressor"]
 _GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
 
 
-def _holdout_rows(n: int, fraction: float, seed: int) -> torch.Tensor:
-    """``[N]`` bool: row ``i`` is held out iff ``frac((i + 1) · φ + seed · √2) < fraction``.
+def _holdout_rows(mask: torch.Tensor, fraction: float, seed: int) -> torch.Tensor:
+    """``mask [E, N]`` -> ``[E, N]`` bool: the valid row of rank ``r`` (0-based among the valid rows of
+    its experiment) is held out iff ``frac((r + 1) · φ + seed · √2) < fraction``.
 
-    A fixed low-discrepancy rule of the row index only, so a padded batched fit holds out the same
-    rows as a separate fit of each experiment.
+    A fixed low-discrepancy rule of the rank only, so padded or masked-out rows, wherever they sit,
+    do not change which data rows are held out.
     """
-    i = torch.arange(1, n + 1, dtype=torch.float64)
-    u = torch.frac(i * _GOLDEN + (seed * math.sqrt(2.0)) % 1.0)
-    return u < fraction
+    rank = torch.cumsum(mask.to(torch.int64), dim=1).to(torch.float64)  # r + 1 on valid rows
+    u = torch.frac(rank * _GOLDEN + (seed * math.sqrt(2.0)) % 1.0)
+    return mask & (u < fraction)
 
 
 @register("mlp")
@@ -127,10 +128,10 @@ class MLPRegressor:
         """Train E MLPs on the valid rows; ``loocv_mse`` is the training or held-out MSE (see class doc)."""
         t0 = time.perf_counter()
         inp = fit_inputs(obs, act, lengths=lengths, mask=mask, min_rows=1)
-        e, n, d = inp.obs.shape
+        e, _, d = inp.obs.shape
         k = inp.act.shape[2]
         if self.holdout > 0:
-            held = inp.mask & _holdout_rows(n, self.holdout, self.seed)[None, :]
+            held = _holdout_rows(inp.mask, self.holdout, self.seed)
             train = inp.mask & ~held
             if bool((held.sum(1) == 0).any() or (train.sum(1) == 0).any()):
                 raise ValueError(
