@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 from .base import REGRESSORS, FitReport, Regressor, available, make, register
+from .kernel import KernelRegressor
 from .knn import KNNRegressor
 from .mlp import MLPRegressor
 
 __all__ = [
     "REGRESSORS",
+    "KernelRegressor",
     "FitReport",
     "KNNRegressor",
     "MLPRegressor",
