@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import importlib
+from pathlib import Path
+
 import pytest
 import torch
 from regressor_contract import RegressorContract, smooth_data
@@ -163,6 +166,27 @@ def test_registering_a_duplicate_name_raises() -> None:
     with pytest.raises(ValueError):
         register("knn")(KNNRegressor)
     assert REGRESSORS.get("knn") is KNNRegressor
+
+
+def _contract_classes() -> list[type]:
+    """Every RegressorContract subclass in tests/ (their modules are imported by name, as pytest does)."""
+    for f in sorted(Path(__file__).parent.glob("test_*.py")):
+        if "RegressorContract" in f.read_text():
+            importlib.import_module(f.stem)
+    out, todo = [], list(RegressorContract.__subclasses__())
+    while todo:
+        cls = todo.pop()
+        out.append(cls)
+        todo += cls.__subclasses__()
+    return out
+
+
+def test_every_registered_regressor_has_contract_tests() -> None:
+    built = [cls().make_regressor() for cls in _contract_classes()]
+    for name in available():
+        factory = REGRESSORS.get(name)
+        assert isinstance(factory, type), f"{name}: factory is not a class; add it here by hand"
+        assert any(isinstance(reg, factory) for reg in built), f"no RegressorContract subclass tests {name!r}"
 
 
 def test_fit_inputs_zeroes_padding_and_checks_counts() -> None:
