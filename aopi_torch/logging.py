@@ -63,28 +63,40 @@ class TensorBoardLogger:
         """The run folder of each experiment (empty when disabled)."""
         return [self.logdir / n for n in self.run_names] if self.logdir is not None else []
 
-    def scalars(self, tag: str, values: torch.Tensor | Sequence[float], step: int, *, mask: Any = None) -> None:
-        """Write ``values[e]`` under ``tag`` in experiment ``e``'s run; ``mask [E]`` bool skips experiments."""
+    def _steps(self, step: int | torch.Tensor | Sequence[int]) -> list[int]:
+        if isinstance(step, int):
+            return [step] * len(self._writers)
+        steps = [int(s) for s in torch.as_tensor(step).flatten().tolist()]
+        if len(steps) != len(self._writers):
+            raise ValueError(f"got {len(steps)} steps for {len(self._writers)} experiments")
+        return steps
+
+    def scalars(
+        self, tag: str, values: torch.Tensor | Sequence[float], step: int | torch.Tensor, *, mask: Any = None
+    ) -> None:
+        """Write ``values[e]`` under ``tag`` in experiment ``e``'s run at ``step`` (an int, or ``[E]`` one
+        per experiment); ``mask [E]`` bool skips experiments."""
         if not self._writers:
             return
         vals = torch.as_tensor(values, dtype=torch.float64).flatten().tolist()
         if len(vals) != len(self._writers):
             raise ValueError(f"{tag}: got {len(vals)} values for {len(self._writers)} experiments")
         keep = [True] * len(vals) if mask is None else [bool(m) for m in torch.as_tensor(mask).flatten()]
-        for w, v, k in zip(self._writers, vals, keep):
+        for w, v, k, st in zip(self._writers, vals, keep, self._steps(step)):
             if k:
-                w.add_scalar(tag, v, global_step=step)
+                w.add_scalar(tag, v, global_step=st)
 
     def scalar_dict(self, values: Mapping[str, torch.Tensor], step: int, *, mask: Any = None) -> None:
         """:meth:`scalars` for each ``tag → [E]`` entry."""
         for tag, v in values.items():
             self.scalars(tag, v, step, mask=mask)
 
-    def figure(self, tag: str, figures: Mapping[int, "Figure"], step: int) -> None:
+    def figure(self, tag: str, figures: Mapping[int, "Figure"], step: int | torch.Tensor) -> None:
         """Write ``figures[e]`` (a matplotlib figure; closed afterwards) into experiment ``e``'s run."""
+        steps = self._steps(step) if self._writers else []
         for e, fig in figures.items():
             if self._writers:
-                self._writers[e].add_figure(tag, fig, global_step=step, close=True)
+                self._writers[e].add_figure(tag, fig, global_step=steps[e], close=True)
             else:
                 import matplotlib.pyplot as plt
 

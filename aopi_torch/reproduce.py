@@ -37,11 +37,15 @@ PAPER_SUCCESS_PERCENT = {"base": 32, "fb": 88, "fb_h": 92, "m_demo": 80}
 _KEYS = ("success_rate", "pos_error_m", "heading_error_rad", "dataset_size")
 
 
-def _carry_forward(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """``values [S, n]`` with each unmasked entry replaced by the last masked one before it."""
+def _value_at(values: torch.Tensor, mask: torch.Tensor, runs_at: torch.Tensor, run: int) -> torch.Tensor:
+    """``[S]``: each seed's value at its last evaluation (in order) with ``mask`` and ``runs_at <= run``
+    (a seed stopped earlier keeps its last value). ``values, mask, runs_at``: ``[S, n_eval]``."""
     n = values.shape[1]
-    pos = torch.where(mask, torch.arange(n)[None, :], torch.zeros((), dtype=torch.int64)).cummax(1).values
-    return values.gather(1, pos)
+    ok = mask & (runs_at <= run)
+    j = torch.where(ok, torch.arange(n)[None, :], torch.full_like(runs_at, -1)).amax(1)
+    if bool((j < 0).any()):
+        raise ValueError(f"no evaluation at or before run {run} for some seed")
+    return values.gather(1, j[:, None]).squeeze(1)
 
 
 def build_summary(result: TrainResult) -> dict[str, Any]:
@@ -51,7 +55,7 @@ def build_summary(result: TrainResult) -> dict[str, Any]:
     >>> from aopi_torch.trainer import TrainResult
     >>> cfg = TrainConfig(seeds=[0, 1], variants=["base"])
     >>> one = lambda v: torch.tensor([[v], [v + 1.0]])
-    >>> res = TrainResult(cfg, [("base", 0), ("base", 1)], [0],
+    >>> res = TrainResult(cfg, [("base", 0), ("base", 1)], torch.zeros(2, 1, dtype=torch.int64),
     ...     {k: one(0.0) for k in ("success_rate", "pos_error_m", "heading_error_rad", "dataset_size")},
     ...     torch.ones(2, 1, dtype=torch.bool), {}, torch.zeros(2, dtype=torch.int64), None, None, None, None, None)
     >>> s = build_summary(res)
@@ -60,23 +64,18 @@ def build_summary(result: TrainResult) -> dict[str, Any]:
     """
     cfg = result.config
     policies: dict[str, Any] = {}
-    runs = torch.tensor(result.eval_runs, dtype=torch.int64)
     for v in cfg.variants:
         idx = result.index(v)
-        mask = result.curve_mask[idx]  # [S, n]
-        seen = mask.any(0)
-        # the final point of each seed is its last evaluation
-        last = (mask.to(torch.int64) * torch.arange(mask.shape[1])[None, :]).amax(1)
-        finals = {k: result.curve[k][idx].gather(1, last[:, None]).squeeze(1) for k in _KEYS}
-        entry: dict[str, Any] = {k: mean_ci95(finals[k]) for k in _KEYS}
-        entry["practice_runs"] = int(runs[last].max())
-        curve = []
-        carried = {k: _carry_forward(result.curve[k][idx], mask) for k in _KEYS}
-        for j in seen.nonzero().flatten().tolist():
-            point: dict[str, Any] = {"run": int(runs[j])}
-            point.update({k: float(carried[k][:, j].mean()) for k in _KEYS})
-            curve.append(point)
-        entry["curve"] = curve
+        mask = result.curve_mask[idx]  # [S, n_eval]
+        runs_at = result.curve_run[idx]
+        vals = {k: result.curve[k][idx] for k in _KEYS}
+        entry: dict[str, Any] = {k: mean_ci95(vals[k][:, -1]) for k in _KEYS}  # the final evaluation
+        entry["practice_runs"] = int(result.practice_runs[idx].max())
+        points = sorted(set(runs_at[mask].tolist()))
+        entry["curve"] = [
+            {"run": int(x), **{k: float(_value_at(vals[k], mask, runs_at, x).mean()) for k in _KEYS}}
+            for x in points
+        ]
         policies[v] = entry
     return {"seeds": list(cfg.seeds), "config": cfg.to_dict(), "policies": policies}
 

@@ -30,9 +30,11 @@ which other seeds share its batch (a batch is reproducible as a whole).
 
 from __future__ import annotations
 
+import json
 import time
 from dataclasses import dataclass, field
-from typing import Any, Callable, Mapping, Protocol, Sequence
+from pathlib import Path
+from typing import Any, Callable, Sequence
 
 import torch
 from tensordict import TensorDict
@@ -51,6 +53,10 @@ __all__ = [
     "CombinedTeacher",
     "make_teacher",
     "experiment_names",
+    "save_result",
+    "load_policy",
+    "SavedPolicy",
+    "evaluate_policy",
     "mix_seeds",
 ]
 
@@ -161,23 +167,26 @@ class RoundInfo:
     evaluated: bool
     success_rate: torch.Tensor | None = None
     seconds: float = 0.0
+    phase: str = "practice"  # "demo" (run 0), "practice", or "final" (the last evaluation)
 
 
 @dataclass
 class TrainResult:
     """Everything a batch of experiments produced.
 
-    experiments: ``[(variant, seed)]`` of length E (variant-major); eval_runs: the practice-run count at
-    each evaluation; curve: ``key -> [E, n_eval]`` (``success_rate``, ``pos_error_m``, ``heading_error_rad``,
-    ``dataset_size``) with ``curve_mask [E, n_eval]`` (True where experiment e was evaluated); final:
-    ``key -> [E]`` at each experiment's last evaluation; practice_runs: ``[E]`` runs done;
+    experiments: ``[(variant, seed)]`` of length E (variant-major); curve: ``key -> [E, n_eval]``
+    (``success_rate``, ``pos_error_m``, ``heading_error_rad``, ``dataset_size``) at each evaluation, with
+    ``curve_mask [E, n_eval]`` (True where it scored experiment e's current policy) and
+    ``curve_run [E, n_eval]`` (experiment e's practice runs done at that evaluation); the last evaluation
+    scores every experiment's final policy; final: ``key -> [E]`` of that last evaluation;
+    practice_runs: ``[E]`` runs done;
     sizes: ``[E, R+1]`` dataset size after each run (run 0 = demonstrations); added: ``[E, R+1, 3]`` points
     added per run by :class:`Source`; operator_counts: ``[E, R+1, n_ops]`` advice per operator.
     """
 
     config: TrainConfig
     experiments: list[tuple[str, int]]
-    eval_runs: list[int]
+    curve_run: torch.Tensor
     curve: dict[str, torch.Tensor]
     curve_mask: torch.Tensor
     final: dict[str, torch.Tensor]
@@ -197,10 +206,6 @@ class TrainResult:
     def index(self, variant: str) -> torch.Tensor:
         """``[S]`` experiment indices of ``variant`` (in seed order)."""
         return torch.tensor([i for i, (v, _) in enumerate(self.experiments) if v == variant], dtype=torch.int64)
-
-
-class _Policy(Protocol):
-    def __call__(self, obs: torch.Tensor) -> torch.Tensor: ...
 
 
 # --------------------------------------------------------------------------------------------- trainer
@@ -262,7 +267,7 @@ def make_teacher(
         raise ValueError(f"unknown teacher {name!r}; choose 'scripted' or 'recorded'")
     if name == "recorded" and advice_log is None:
         raise ValueError("the recorded teacher needs an advice log (advice_log=...)")
-    kw: dict[str, Any] = {} if env_params is None else {"params": env_params}
+    kw: dict[str, Any] = {} if env_params is None else {"robot": env_params}
     demonstrator = Demonstrator(seed=mix_seeds([seed], salt=3), **kw)
     log = AdviceLog(record_advice) if record_advice is not None else None
     if name == "scripted":
@@ -290,7 +295,7 @@ class Trainer:
     ...                   num_test_goals=4, eval_every=2)
     >>> result = Trainer(cfg).run()                                           # doctest: +SKIP
     >>> result.final["success_rate"].shape, result.curve_mask.shape          # doctest: +SKIP
-    (torch.Size([2]), torch.Size([2, 2]))
+    (torch.Size([2]), torch.Size([2, 3]))
     """
 
     def __init__(
@@ -421,7 +426,7 @@ class Trainer:
         ro = self._rollout(env, goals)
         return final_errors(final_pose(ro), goals), ro
 
-    def _log_eval(self, run: int, scores: dict[str, torch.Tensor], who: torch.Tensor, ro: TensorDict,
+    def _log_eval(self, run: torch.Tensor, scores: dict[str, torch.Tensor], who: torch.Tensor, ro: TensorDict,
                   errs: FinalErrors, goals: torch.Tensor) -> None:
         log = self.logger
         if not log.enabled:
@@ -436,7 +441,7 @@ class Trainer:
                 name = log.run_names[e]
                 figs[e] = ground_paths_figure(
                     ro["pose"][e], ro["valid"][e], goals[e], errs.success[e],
-                    title=f"{name}, run {run}: success {float(scores['success_rate'][e]):.0%}",
+                    title=f"{name}, run {int(run[e])}: success {float(scores['success_rate'][e]):.0%}",
                 )
             log.figure("eval/ground_paths", figs, run)
 
@@ -473,29 +478,29 @@ class Trainer:
         practice_env = self._env([E, B], salt=0) if R > 0 else None
         eval_env = self._env([E, test_goals.shape[1]], salt=1)
 
-        eval_runs: list[int] = []
         curve_vals: list[dict[str, torch.Tensor]] = []
         curve_who: list[torch.Tensor] = []
+        curve_run: list[torch.Tensor] = []
+        done_runs = torch.zeros(E, dtype=torch.int64)
         stopped = torch.zeros(E, dtype=torch.bool)
-        best = torch.full((E,), -1.0)
         since_best = torch.zeros(E, dtype=torch.int64)
 
-        def evaluate(run: int, who: torch.Tensor) -> dict[str, torch.Tensor]:
+        def evaluate(who: torch.Tensor) -> dict[str, torch.Tensor]:
             errs, ro = self._evaluate(eval_env, test_goals)
             scores = errs.mean(-1)
             scores["dataset_size"] = self.dataset.length.to(torch.float32)
-            eval_runs.append(run)
             curve_vals.append({k: v.clone() for k, v in scores.items()})
             curve_who.append(who.clone())
-            self._log_eval(run, scores, who, ro, errs, test_goals)
+            curve_run.append(done_runs.clone())
+            self._log_eval(done_runs, scores, who, ro, errs, test_goals)
             return scores
 
-        scores = evaluate(0, torch.ones(E, dtype=torch.bool))
+        all_e = torch.ones(E, dtype=torch.bool)
+        scores = evaluate(all_e)
         best = scores["success_rate"].clone()
         if self.callback:
-            self.callback(RoundInfo(0, torch.ones(E, dtype=torch.bool), self.dataset.length.clone(),
-                                    added[:, 0].sum(-1), mse, True, scores["success_rate"],
-                                    time.perf_counter() - t_start))
+            self.callback(RoundInfo(0, all_e, self.dataset.length.clone(), added[:, 0].sum(-1), mse, True,
+                                    scores["success_rate"], time.perf_counter() - t_start, phase="demo"))
 
         ops = self.operators
         last_round = 0
@@ -530,22 +535,23 @@ class Trainer:
                 demo = self.teacher.demonstrate(goals_s)
                 self._append_demos(demo, demo_mode, source=Source.MORE_DEMO, run=r)
 
+            done_runs += active.to(torch.int64)
             added[:, r] = self.dataset.counts_by_source() - before
             sizes[:, r] = self.dataset.length
             changed = bool(added[:, r].sum() > 0)
             mse = self._fit() if changed else None  # line 19: re-derive (warm-started)
             self._log_round(r, active, added[:, r], op_counts[:, r], mse)
 
-            due = active & ((self.runs == r) | torch.tensor(r % cfg.eval_every == 0))
-            evaluated = bool(due.any())
+            # intermediate policies (Fig. 5); the final evaluation after the loop covers run R
+            evaluated = r % cfg.eval_every == 0 and r < R
             scores = None
             if evaluated:
-                scores = evaluate(r, due)
+                scores = evaluate(active)
                 if cfg.plateau_patience is not None:
                     improved = scores["success_rate"] > best + 1e-9
-                    best = torch.where(due & improved, scores["success_rate"], best)
-                    since_best = torch.where(due, torch.where(improved, 0, since_best + 1), since_best)
-                    stopped |= due & (since_best >= cfg.plateau_patience)
+                    best = torch.where(active & improved, scores["success_rate"], best)
+                    since_best = torch.where(active, torch.where(improved, 0, since_best + 1), since_best)
+                    stopped |= active & (since_best >= cfg.plateau_patience)
             if self.callback:
                 self.callback(RoundInfo(r, active, self.dataset.length.clone(), added[:, r].sum(-1), mse,
                                         evaluated, None if scores is None else scores["success_rate"],
@@ -554,21 +560,30 @@ class Trainer:
         # rounds not run (every experiment had stopped): the sizes stay where they were
         sizes[:, last_round + 1 :] = sizes[:, last_round : last_round + 1]
 
+        # final policies (Table 2, Fig. 4): every experiment's policy is frozen after its last round, so
+        # one batched evaluation at the end scores each one after its own number of practice runs
+        if R > 0:
+            t_final = time.perf_counter()
+            scores = evaluate(all_e)
+            if self.callback:
+                self.callback(RoundInfo(last_round, all_e, self.dataset.length.clone(),
+                                        torch.zeros(E, dtype=torch.int64), None, True, scores["success_rate"],
+                                        time.perf_counter() - t_final, phase="final"))
+
         keys = ("success_rate", "pos_error_m", "heading_error_rad", "dataset_size")
         curve = {k: torch.stack([c[k] for c in curve_vals], dim=1) for k in keys}
         curve_mask = torch.stack(curve_who, dim=1)
-        last_eval = (curve_mask.to(torch.int64) * torch.arange(len(eval_runs))[None, :]).amax(1)
-        final = {k: curve[k].gather(1, last_eval[:, None]).squeeze(1) for k in keys}
-        practice_runs = torch.tensor(eval_runs, dtype=torch.int64)[last_eval]
+        runs_at = torch.stack(curve_run, dim=1)
+        final = {k: v[:, -1].clone() for k, v in curve.items()}
 
         self.logger.hparams(
-            [self._hparams(e, int(practice_runs[e])) for e in range(E)],
+            [self._hparams(e, int(done_runs[e])) for e in range(E)],
             [{f"final/{k}": float(final[k][e]) for k in keys} for e in range(E)],
         )
         self.logger.flush()
         return TrainResult(
-            config=cfg, experiments=list(self.experiments), eval_runs=eval_runs, curve=curve,
-            curve_mask=curve_mask, final=final, practice_runs=practice_runs, sizes=sizes, added=added,
+            config=cfg, experiments=list(self.experiments), curve_run=runs_at, curve=curve,
+            curve_mask=curve_mask, final=final, practice_runs=done_runs, sizes=sizes, added=added,
             operator_counts=op_counts, dataset=self.dataset, regressor=self.regressor,
             seconds=time.perf_counter() - t_start,
         )
@@ -601,3 +616,80 @@ class Trainer:
             for j, op in enumerate(self.operators):
                 name = getattr(op, "name", str(j))
                 log.scalars(f"teacher/operator/{name}", ops[:, j], run, mask=active)
+
+
+# ------------------------------------------------------------------------------------- save / load
+
+
+def save_result(result: TrainResult, out_dir: str | Path) -> Path:
+    """Write what ``aopi eval`` needs, no pickled objects: ``config.json``, ``experiments.json``,
+    ``dataset/`` (Dataset memmap + manifest) and ``regressor.pt`` (the regressor's ``state_dict``)."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    result.config.save(out / "config.json")
+    (out / "experiments.json").write_text(json.dumps(
+        [{"name": f"{v}-seed{s}", "variant": v, "seed": s, "practice_runs": int(n)}
+         for (v, s), n in zip(result.experiments, result.practice_runs.tolist())], indent=2) + "\n")
+    result.dataset.save(out / "dataset")
+    torch.save(result.regressor.state_dict(), out / "regressor.pt")
+    return out
+
+
+@dataclass
+class SavedPolicy:
+    """A trained batch loaded back: config, experiment list, Dataset ``[E, ·]`` and fitted regressor."""
+
+    config: TrainConfig
+    experiments: list[dict[str, Any]]
+    dataset: Dataset
+    regressor: Any
+
+
+def load_policy(run_dir: str | Path) -> SavedPolicy:
+    """Load what :func:`save_result` wrote; a folder that does not hold it is refused with one line."""
+    from .regressors import make
+
+    d = Path(run_dir)
+    missing = [n for n in ("config.json", "experiments.json", "dataset", "regressor.pt") if not (d / n).exists()]
+    if missing:
+        raise ValueError(f"{d}: not a saved training run (missing {', '.join(missing)}); "
+                         "write one with `aopi train --out DIR`")
+    config = TrainConfig.load(d / "config.json")
+    experiments = json.loads((d / "experiments.json").read_text())
+    dataset = Dataset.load(d / "dataset")
+    if dataset.num_experiments != len(experiments):
+        raise ValueError(f"{d}: dataset has {dataset.num_experiments} experiments, experiments.json "
+                         f"lists {len(experiments)}")
+    state = torch.load(d / "regressor.pt", weights_only=True)
+    regressor = make(config.regressor, **config.regressor_kwargs)
+    regressor.load_state_dict(state)
+    return SavedPolicy(config, experiments, dataset, regressor)
+
+
+def evaluate_policy(
+    regressor: Any,
+    goals: torch.Tensor,
+    *,
+    seed: int = 0,
+    env_params: Any = None,
+    max_steps: int | None = None,
+) -> tuple[FinalErrors, TensorDict]:
+    """Roll a batched-fitted regressor out on ``goals [E, N, 3]`` (true-pose scoring).
+
+    Returns ``(FinalErrors [E, N], rollout [E, N, T])``.
+    """
+    from .envs import SegwayEnv, final_pose, rollout
+
+    kw: dict[str, Any] = {"seed": int(seed)}
+    if env_params is not None:
+        kw["params"] = env_params
+    if max_steps is not None:
+        kw["max_steps"] = max_steps
+    env = SegwayEnv(batch_size=list(goals.shape[:2]), **kw)
+
+    def policy(obs: torch.Tensor) -> torch.Tensor:
+        with torch.no_grad():
+            return regressor.predict(obs)
+
+    ro = rollout(env, policy, goals, max_steps=max_steps)
+    return final_errors(final_pose(ro), goals), ro

@@ -1,0 +1,196 @@
+"""``aopi reproduce``: the four policies of section 3.1.2 over several seeds — Table 2 and Figs. 4-6."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from typing import Any, Callable
+
+__all__ = ["add_parser", "parse_seeds", "parse_practice_runs", "add_experiment_args", "config_from_args",
+           "progress_callback"]
+
+
+def parse_seeds(text: str) -> list[int]:
+    """``"5"`` → ``[0, 1, 2, 3, 4]``; ``"3,7,11"`` → ``[3, 7, 11]`` (``"7,"`` → ``[7]``).
+
+    >>> parse_seeds("3"), parse_seeds("3,7,11")
+    ([0, 1, 2], [3, 7, 11])
+    """
+    text = text.strip()
+    try:
+        if "," in text:
+            seeds = [int(t) for t in text.split(",") if t.strip()]
+            if not seeds:
+                raise ValueError
+        else:
+            n = int(text)
+            if n < 1:
+                raise argparse.ArgumentTypeError(f"--seeds N needs N >= 1, got {n}")
+            seeds = list(range(n))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"--seeds takes a count (5) or a comma-separated list (3,7,11), got {text!r}"
+        ) from None
+    if len(set(seeds)) != len(seeds):
+        raise argparse.ArgumentTypeError(f"--seeds must be distinct, got {text!r}")
+    if any(s < 0 for s in seeds):
+        raise argparse.ArgumentTypeError(f"--seeds must be >= 0, got {text!r}")
+    return seeds
+
+
+def parse_practice_runs(text: str) -> dict[str, int]:
+    """``"fb=60,fb_h=59,m_demo=51"`` → dict; one bare number sets every improvement variant.
+
+    >>> parse_practice_runs("fb=3,m_demo=2"), parse_practice_runs("4")
+    ({'fb': 3, 'm_demo': 2}, {'fb': 4, 'fb_h': 4, 'm_demo': 4})
+    """
+    from ..config import VARIANTS
+
+    text = text.strip()
+    try:
+        if "=" not in text:
+            n = int(text)
+            out = {"fb": n, "fb_h": n, "m_demo": n}
+        else:
+            out = {}
+            for part in text.split(","):
+                name, _, num = part.partition("=")
+                name = name.strip()
+                if name not in VARIANTS or name == "base":
+                    raise argparse.ArgumentTypeError(f"--practice-runs: unknown variant {name!r}")
+                out[name] = int(num)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"--practice-runs takes N or fb=60,fb_h=59,m_demo=51, got {text!r}"
+        ) from None
+    if any(v < 0 for v in out.values()):
+        raise argparse.ArgumentTypeError("--practice-runs must be >= 0")
+    return out
+
+
+def _positive(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {n}")
+    return n
+
+
+def add_experiment_args(p: argparse.ArgumentParser, *, default_seeds: str) -> None:
+    """Options shared by ``reproduce`` and ``train``."""
+    p.add_argument("--seeds", type=parse_seeds, default=parse_seeds(default_seeds), metavar="N|S1,S2,...",
+                   help=f"number of seeds (0..N-1) or a comma-separated list (default {default_seeds})")
+    p.add_argument("--regressor", default="kernel", metavar="NAME",
+                   help="policy derivation by registry name: kernel (default; eq. 1 with LOOCV-tuned Σ⁻¹), "
+                   "knn, mlp, or one you registered")
+    p.add_argument("--goals-per-round", type=_positive, default=1, metavar="B",
+                   help="practice goals rolled out per round (default 1, the source's protocol)")
+    p.add_argument("--test-goals", type=_positive, default=100, metavar="N",
+                   help="size of the independent test set (default 100)")
+    p.add_argument("--eval-every", type=_positive, default=10, metavar="K",
+                   help="evaluate intermediate policies every K practice runs (default 10)")
+    p.add_argument("--demos", type=_positive, default=9, metavar="N",
+                   help="demonstrations in the demonstration phase (default 9)")
+    p.add_argument("--plateau-patience", type=_positive, default=None, metavar="P",
+                   help="stop an experiment once its test success has not improved for P evaluations")
+    p.add_argument("--max-steps", type=_positive, default=None, metavar="T",
+                   help="episode time limit in steps (default: the environment's)")
+    p.add_argument("--logdir", default="runs", metavar="DIR",
+                   help="TensorBoard root: one run folder per experiment (default runs/)")
+    p.add_argument("--no-tensorboard", action="store_true", help="write no TensorBoard files")
+    p.add_argument("--no-path-figures", action="store_true",
+                   help="skip the ground-path figures at each evaluation (faster)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def config_from_args(args: argparse.Namespace, *, variants: list[str], practice_runs: dict[str, int],
+                     teacher: str = "scripted") -> Any:
+    from ..config import TrainConfig
+    from ..regressors import available
+
+    if args.regressor not in available():
+        raise ValueError(f"unknown regressor {args.regressor!r}; registered: {', '.join(sorted(available()))}")
+    return TrainConfig(
+        seeds=args.seeds, variants=variants, practice_runs=practice_runs, num_demos=args.demos,
+        goals_per_round=args.goals_per_round, num_test_goals=args.test_goals, eval_every=args.eval_every,
+        plateau_patience=args.plateau_patience, regressor=args.regressor, teacher=teacher,
+        max_steps=args.max_steps,
+    )
+
+
+def progress_callback(config: Any, *, quiet: bool) -> tuple[Callable[[Any], None], Callable[[], None]]:
+    """A tqdm bar over the practice runs (stderr); returns ``(callback, close)``."""
+    from tqdm import tqdm
+
+    bar = tqdm(total=config.max_runs + 1, desc="demonstrations", unit="run", disable=quiet, file=sys.stderr,
+               dynamic_ncols=True)
+    variants = [v for v in config.variants for _ in config.seeds]
+    seen: dict[str, float] = {}
+
+    def callback(info: Any) -> None:
+        bar.set_description(f"practice run {info.run}/{config.max_runs}")
+        if info.success_rate is not None:
+            for v in config.variants:
+                idx = [i for i, name in enumerate(variants) if name == v and bool(info.active[i])]
+                if idx or info.run == 0:
+                    idx = idx or [i for i, name in enumerate(variants) if name == v]
+                    seen[v] = float(info.success_rate[idx].mean())
+            bar.set_postfix({v: f"{s:.0%}" for v, s in seen.items()}, refresh=False)
+        bar.update(1)
+
+    return callback, bar.close
+
+
+def add_parser(subparsers: Any) -> None:
+    p = subparsers.add_parser(
+        "reproduce",
+        help="the four policies over several seeds: Table 2 and Figs. 4-6",
+        description="Run Base, FB, FB-H and M-Demo (section 3.1.2) for every seed in one batched "
+        "computation; print the Table 2 analogue (test-set success %, mean errors, dataset sizes, 95% CIs "
+        "over seeds) and write DIR/summary.json, DIR/fig4_final_errors.png, "
+        "DIR/fig5_intermediate_errors.png and DIR/fig6_dataset_growth.png.",
+    )
+    add_experiment_args(p, default_seeds="5")
+    p.add_argument("--out", default="out", metavar="DIR", help="where summary.json and the figures go (default out/)")
+    p.add_argument("--variants", default="base,fb,fb_h,m_demo", metavar="V1,V2",
+                   help="policies to develop (default base,fb,fb_h,m_demo)")
+    p.add_argument("--practice-runs", type=parse_practice_runs, default={}, metavar="fb=60,...",
+                   help="practice runs per variant (default fb=60,fb_h=59,m_demo=51, the source's counts)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..config import VARIANTS
+    from ..reproduce import format_table, reproduce
+
+    variants = [v.strip() for v in args.variants.split(",") if v.strip()]
+    bad = [v for v in variants if v not in VARIANTS]
+    if bad or not variants:
+        print(f"aopi reproduce: error: unknown variant(s) {bad}; choose from {', '.join(VARIANTS)}", file=sys.stderr)
+        return 2
+    try:
+        config = config_from_args(args, variants=variants, practice_runs=args.practice_runs)
+    except ValueError as err:
+        print(f"aopi reproduce: error: {err}", file=sys.stderr)
+        return 2
+    callback, close = progress_callback(config, quiet=args.quiet)
+    t0 = time.perf_counter()
+    try:
+        summary, result = reproduce(
+            config, out_dir=args.out, logdir=None if args.no_tensorboard else args.logdir,
+            callback=callback, path_figures=not args.no_path_figures,
+        )
+    finally:
+        close()
+    seconds = time.perf_counter() - t0
+    print(format_table(summary))
+    print(f"\nwrote {args.out}/summary.json, fig4_final_errors.png, fig5_intermediate_errors.png, "
+          f"fig6_dataset_growth.png")
+    if not args.no_tensorboard:
+        print(f"TensorBoard: tensorboard --logdir {args.logdir}  ({len(result.experiments)} runs)")
+    print(f"{len(result.experiments)} experiments ({len(config.seeds)} seeds × {len(variants)} policies) "
+          f"in {seconds:.1f} s")
+    return 0

@@ -1,0 +1,85 @@
+"""``aopi train``: develop one policy (variant) with a scripted or recorded teacher, and save it."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from .reproduce import add_experiment_args, config_from_args, progress_callback
+
+__all__ = ["add_parser"]
+
+
+def add_parser(subparsers: Any) -> None:
+    p = subparsers.add_parser(
+        "train",
+        help="develop one policy (base, fb, fb_h or m_demo) and save it for `aopi eval`",
+        description="Demonstration phase, then practice runs with the chosen teacher (Algorithm 1). "
+        "Saves DIR/config.json, DIR/experiments.json, DIR/dataset/ and DIR/regressor.pt (state_dict), "
+        "plus DIR/summary.json. With --teacher recorded, advice is replayed from --advice-log (a JSONL log "
+        "written by --record-advice or the F3MRP page); demonstrations come from the scripted demonstrator.",
+    )
+    p.add_argument("--variant", required=True, choices=["fb", "fb_h", "m_demo", "base"],
+                   help="the policy to develop (section 3.1.2)")
+    p.add_argument("--teacher", default="scripted", choices=["scripted", "recorded"],
+                   help="who advises (default scripted)")
+    p.add_argument("--advice-log", default=None, metavar="F", help="JSONL advice log to replay (--teacher recorded)")
+    p.add_argument("--record-advice", default=None, metavar="F",
+                   help="append every advice given to this JSONL log (replay it with --teacher recorded)")
+    p.add_argument("--practice-runs", type=int, default=None, metavar="N",
+                   help="practice runs (default 60 fb, 59 fb_h, 51 m_demo, 0 base)")
+    add_experiment_args(p, default_seeds="0,")
+    p.add_argument("--out", default="out/train", metavar="DIR", help="where the policy is saved (default out/train)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..logging import TensorBoardLogger
+    from ..reproduce import build_summary, format_table, write_summary
+    from ..trainer import Trainer, experiment_names, make_teacher, mix_seeds, save_result
+
+    def fail(msg: str) -> int:
+        print(f"aopi train: error: {msg}", file=sys.stderr)
+        return 2
+
+    if args.teacher == "recorded" and not args.advice_log:
+        return fail("--teacher recorded needs --advice-log F")
+    if args.teacher == "scripted" and args.advice_log:
+        return fail("--advice-log is only read by --teacher recorded")
+    if args.advice_log and not Path(args.advice_log).is_file():
+        return fail(f"advice log {args.advice_log} does not exist")
+    if args.record_advice and args.advice_log and Path(args.record_advice).resolve() == Path(args.advice_log).resolve():
+        return fail("--record-advice must not be the --advice-log being replayed")
+    if args.practice_runs is not None and args.practice_runs < 0:
+        return fail("--practice-runs must be >= 0")
+    if args.variant == "base" and args.practice_runs:
+        return fail("base has no practice runs")
+    runs = {} if args.practice_runs is None or args.variant == "base" else {args.variant: args.practice_runs}
+    try:
+        config = config_from_args(args, variants=[args.variant], practice_runs=runs, teacher=args.teacher)
+        teacher = make_teacher(args.teacher, seed=mix_seeds(config.seeds, salt=2), advice_log=args.advice_log,
+                               record_advice=args.record_advice)
+    except ValueError as err:
+        return fail(str(err))
+    callback, close = progress_callback(config, quiet=args.quiet)
+    names = experiment_names(config.variants, config.seeds)
+    t0 = time.perf_counter()
+    try:
+        with TensorBoardLogger(None if args.no_tensorboard else args.logdir, names) as logger:
+            result = Trainer(config, teacher=teacher, logger=logger, callback=callback,
+                             path_figures=not args.no_path_figures).run()
+    except ValueError as err:  # e.g. a recorded log that does not match these executions
+        return fail(str(err))
+    finally:
+        close()
+    out = save_result(result, args.out)
+    summary = build_summary(result)
+    write_summary(summary, out / "summary.json")
+    print(format_table(summary))
+    print(f"\nsaved the policy to {out}/ (evaluate it with `aopi eval {out}`) in {time.perf_counter() - t0:.1f} s")
+    if args.record_advice:
+        print(f"advice recorded to {args.record_advice}")
+    return 0
