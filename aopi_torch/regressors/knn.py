@@ -14,6 +14,7 @@ from .base import FitReport, register
 __all__ = ["KNNRegressor"]
 
 _EPS = 1e-12
+_BLOCK_ENTRIES = 1 << 22
 
 
 @register("knn")
@@ -31,7 +32,8 @@ class KNNRegressor:
     Args:
         k: neighbours per query (fewer when an experiment has fewer valid rows).
         weighted: False: plain mean; True: weights ``1 / distance`` (an exact match dominates).
-        chunk_size: query rows per block; memory is O(E · chunk_size · N).
+        chunk_size: query rows per block; memory is O(E · chunk_size · N). ``None`` picks the block so
+            that one distance block holds about 2**22 entries (16 MiB).
 
     >>> obs = torch.tensor([[0.0, 0, 0], [1, 0, 0], [5, 0, 0]])
     >>> act = torch.tensor([[0.0, 1], [1, 1], [5, 1]])
@@ -42,14 +44,14 @@ class KNNRegressor:
     [[1.0, 1.0]]
     """
 
-    def __init__(self, k: int = 5, *, weighted: bool = False, chunk_size: int = 1024) -> None:
+    def __init__(self, k: int = 5, *, weighted: bool = False, chunk_size: int | None = None) -> None:
         if int(k) < 1:
             raise ValueError(f"k must be >= 1, got {k}")
-        if int(chunk_size) < 1:
-            raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
+        if chunk_size is not None and int(chunk_size) < 1:
+            raise ValueError(f"chunk_size must be >= 1 or None, got {chunk_size}")
         self.k = int(k)
         self.weighted = bool(weighted)
-        self.chunk_size = int(chunk_size)
+        self.chunk_size = None if chunk_size is None else int(chunk_size)
         self._state: dict[str, Any] | None = None
 
     # ------------------------------------------------------------------ core
@@ -61,9 +63,10 @@ class KNNRegressor:
         e, n, _ = x.shape
         kk = min(self.k, n)
         e_idx = torch.arange(e)[:, None, None]
+        chunk = self.chunk_size or max(1, _BLOCK_ENTRIES // (e * n))
         out = []
-        for start in range(0, q.shape[1], self.chunk_size):  # blocks bound memory; vectorised inside
-            qc = q[:, start : start + self.chunk_size]
+        for start in range(0, q.shape[1], chunk):  # blocks bound memory; vectorised inside
+            qc = q[:, start : start + chunk]
             c = qc.shape[1]
             dist = torch.cdist(qc, x, compute_mode="donot_use_mm_for_euclid_dist")  # [E, c, N]
             dist = dist.masked_fill(~mask[:, None, :], float("inf"))
@@ -140,7 +143,8 @@ class KNNRegressor:
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         cfg = state["config"]
-        self.k, self.weighted, self.chunk_size = int(cfg["k"]), bool(cfg["weighted"]), int(cfg["chunk_size"])
+        self.k, self.weighted = int(cfg["k"]), bool(cfg["weighted"])
+        self.chunk_size = None if cfg["chunk_size"] is None else int(cfg["chunk_size"])
         self._state = {
             key: (state[key].clone() if isinstance(state[key], torch.Tensor) else state[key])
             for key in ("x", "act", "mask", "mean", "std", "batched")
