@@ -20,8 +20,8 @@ __all__ = [
     "GoalSet",
     "GoalSetExhausted",
     "bounds_from_rollout",
-    "sample_goals",
     "practice_and_test_sets",
+    "sample_goals",
 ]
 
 #: Default goal bounds ``[3, 2]`` (rows x, y, θ; columns low, high): goals 1-3.5 m ahead, up to

@@ -25,6 +25,7 @@ from tensordict.nn import TensorDictModuleBase
 
 from .features import positioning_features
 from .segway import (
+    DEFAULT_PARAMS,
     INIT_NOISE_DIM,
     NOISE_DIM,
     SegwayConstants,
@@ -35,7 +36,7 @@ from .segway import (
     segway_step,
 )
 
-__all__ = ["rollout", "rollout_from_state", "final_pose", "single_thread", "Policy"]
+__all__ = ["Policy", "final_pose", "rollout", "rollout_from_state", "single_thread"]
 
 Policy = Callable[[torch.Tensor], torch.Tensor]
 #: ``act_fn(observation [*batch, 3], state, t) -> action [*batch, 2]``: a controller that may read the
@@ -70,7 +71,7 @@ def rollout_from_state(
     act_fn: StateFeedback,
     goals: torch.Tensor,
     *,
-    params: SegwayParams | SegwayConstants = SegwayParams(),
+    params: SegwayParams | SegwayConstants = DEFAULT_PARAMS,
     max_steps: int = 450,
     generator: torch.Generator | None = None,
 ) -> TensorDict:
@@ -146,7 +147,7 @@ def _assemble(
     n = act.shape[0]
     nb = batch.numel()
     done = term | trunc  # [n, *batch]
-    flat = lambda x: x.reshape(x.shape[0], nb, *x.shape[1 + len(batch) :])  # noqa: E731
+    flat = lambda x: x.reshape(x.shape[0], nb, *x.shape[1 + len(batch) :])
     done_f = flat(done)
     # episode length: index of the first done step + 1 (n when never done)
     first_done = torch.where(done_f.any(0), done_f.to(torch.uint8).argmax(0), n - 1)  # [nb]
@@ -160,7 +161,7 @@ def _assemble(
     obs_e = flat(obs)[idx_ext, b]  # [nb, n+1, 3]
     action = flat(act)[idx_cur, b] * valid.unsqueeze(-1)
     out_shape = (*batch, n)
-    unflat = lambda x: x.reshape(*out_shape, *x.shape[2:])  # noqa: E731
+    unflat = lambda x: x.reshape(*out_shape, *x.shape[2:])
     reward = unflat(flat(rew)[idx_cur, b].unsqueeze(-1))
     done_o = unflat(done_f[idx_cur, b].unsqueeze(-1))
     term_o = unflat(flat(term)[idx_cur, b].unsqueeze(-1))

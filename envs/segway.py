@@ -45,14 +45,15 @@ from .features import positioning_features, wrap_angle
 from .goals import DEFAULT_GOAL_BOUNDS, sample_goals
 
 __all__ = [
-    "SegwayParams",
-    "SegwayState",
+    "DEFAULT_PARAMS",
+    "INIT_NOISE_DIM",
+    "NOISE_DIM",
     "SegwayConstants",
     "SegwayEnv",
-    "segway_step",
+    "SegwayParams",
+    "SegwayState",
     "initial_state",
-    "NOISE_DIM",
-    "INIT_NOISE_DIM",
+    "segway_step",
 ]
 
 #: Standard normals consumed by one :func:`segway_step`: speed noise (v, ω), odometry slip (v, ω).
@@ -97,6 +98,10 @@ class SegwayParams:
     reward_heading_weight_m_per_rad: float = 0.5  # reward = -(e_xy + w·|e_θ|), true pose
 
 
+#: The default robot (a module-level instance, shared as a default argument; it is frozen).
+DEFAULT_PARAMS = SegwayParams()
+
+
 class SegwayConstants(NamedTuple):
     """Tensors precomputed from :class:`SegwayParams` for :func:`segway_step` (float32, CPU)."""
 
@@ -119,7 +124,7 @@ class SegwayConstants(NamedTuple):
     @classmethod
     def from_params(cls, p: SegwayParams) -> SegwayConstants:
         dt = p.dt_s
-        t = lambda *v: torch.tensor(v, dtype=torch.float32)  # noqa: E731
+        t = lambda *v: torch.tensor(v, dtype=torch.float32)
         # slip variance of a displacement is k·|distance|; as a speed (÷dt²) it is k·|speed|/dt.
         slip = t([p.slip_var_m2_per_m, 0.0], [p.slip_heading_var_per_m, p.slip_heading_var_per_rad]) / dt
         return cls(
@@ -282,7 +287,7 @@ class SegwayEnv(EnvBase):
         batch_size: list[int] | tuple[int, ...] | torch.Size = (1,),
         *,
         seed: int | None = None,
-        params: SegwayParams = SegwayParams(),
+        params: SegwayParams = DEFAULT_PARAMS,
         max_steps: int = 450,
         goal_bounds: torch.Tensor = DEFAULT_GOAL_BOUNDS,
     ) -> None:
@@ -302,7 +307,7 @@ class SegwayEnv(EnvBase):
     def _make_specs(self) -> None:
         bs = self.batch_size
         c = self.consts
-        vec = lambda n: Unbounded(shape=(*bs, n), dtype=torch.float32)  # noqa: E731
+        vec = lambda n: Unbounded(shape=(*bs, n), dtype=torch.float32)
         self.observation_spec = Composite(
             observation=vec(3), pose=vec(3), odom=vec(3), goal=vec(3), velocity=vec(2), shape=bs
         )
@@ -359,7 +364,9 @@ class SegwayEnv(EnvBase):
         self._state = fresh
         obs = positioning_features(fresh.odom, fresh.goal)
         err = fresh.goal - fresh.pose
-        reward = -(torch.hypot(err[..., 0], err[..., 1]) + self.consts.heading_weight * wrap_angle(err[..., 2]).abs())
+        reward = -(
+            torch.hypot(err[..., 0], err[..., 1]) + self.consts.heading_weight * wrap_angle(err[..., 2]).abs()
+        )
         false = torch.zeros(bs, dtype=torch.bool)
         out = self._outputs(fresh, obs, reward, false, false)
         del out["reward"]

@@ -10,5 +10,12 @@ from .recorded import RecordedTeacher
 from .scripted import ScriptedTeacher
 
 __all__: list[str] = []
-__all__ += ["Teacher", "AdviceLog", "execution_fingerprint", "read_advice_log", "RecordedTeacher", "ScriptedTeacher"]
+__all__ += [
+    "AdviceLog",
+    "RecordedTeacher",
+    "ScriptedTeacher",
+    "Teacher",
+    "execution_fingerprint",
+    "read_advice_log",
+]
 __all__ += ["Demonstrator", "DemonstratorParams", "load_demonstrations", "save_demonstrations"]

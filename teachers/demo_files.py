@@ -30,14 +30,24 @@ import math
 from pathlib import Path
 
 import torch
+from aopi_torch.envs.features import positioning_features, wrap_angle
 from tensordict import TensorDict, TensorDictBase
 
-from aopi_torch.envs.features import positioning_features, wrap_angle
-
-__all__ = ["load_demonstrations", "save_demonstrations", "FORMAT_LINE", "COLUMNS"]
+__all__ = ["COLUMNS", "FORMAT_LINE", "load_demonstrations", "save_demonstrations"]
 
 FORMAT_LINE = "# aopi-torch demonstrations v1"
-COLUMNS = ["demo", "time_s", "v_cmd", "w_cmd", "odom_x", "odom_y", "odom_theta", "goal_x", "goal_y", "goal_theta"]
+COLUMNS = [
+    "demo",
+    "time_s",
+    "v_cmd",
+    "w_cmd",
+    "odom_x",
+    "odom_y",
+    "odom_theta",
+    "goal_x",
+    "goal_y",
+    "goal_theta",
+]
 _HEADING_WEIGHT = 0.5  # as SegwayParams.reward_heading_weight_m_per_rad
 
 

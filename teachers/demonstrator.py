@@ -22,13 +22,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-from tensordict import TensorDict
-
 from aopi_torch.envs.features import wrap_angle
 from aopi_torch.envs.rollout import rollout_from_state
-from aopi_torch.envs.segway import SegwayConstants, SegwayParams, SegwayState
+from aopi_torch.envs.segway import DEFAULT_PARAMS, SegwayConstants, SegwayParams, SegwayState
+from tensordict import TensorDict
 
-__all__ = ["DemonstratorParams", "Demonstrator", "polar_control"]
+__all__ = ["Demonstrator", "DemonstratorParams", "polar_control"]
 
 
 @dataclass(frozen=True)
@@ -113,7 +112,7 @@ class Demonstrator:
         *,
         seed: int | None = None,
         params: DemonstratorParams = DemonstratorParams(),
-        robot: SegwayParams = SegwayParams(),
+        robot: SegwayParams = DEFAULT_PARAMS,
         max_steps: int = 450,
     ) -> None:
         self.params = params
@@ -145,8 +144,16 @@ class Demonstrator:
         p = self.params
         v_max, v_min, w_max = self._limits()
         act = polar_control(
-            pose, goal, k_rho=p.k_rho, k_alpha=p.k_alpha, h=p.h, v_max=v_max, v_min=v_min, w_max=w_max,
-            near_radius_m=p.near_radius_m, k_heading=p.k_heading,
+            pose,
+            goal,
+            k_rho=p.k_rho,
+            k_alpha=p.k_alpha,
+            h=p.h,
+            v_max=v_max,
+            v_min=v_min,
+            w_max=w_max,
+            near_radius_m=p.near_radius_m,
+            k_heading=p.k_heading,
         )
         return torch.where(self._stopped(pose, goal).unsqueeze(-1), 0.0, act)
 
@@ -191,8 +198,16 @@ class Demonstrator:
             )
             mem["released"] = mem["released"] | self._stopped(seen, goals)
             cmd = polar_control(
-                seen, goals, k_rho=k_rho, k_alpha=k_alpha, h=h, v_max=speed, v_min=v_min, w_max=w_max,
-                near_radius_m=p.near_radius_m, k_heading=p.k_heading * factors[..., 1],
+                seen,
+                goals,
+                k_rho=k_rho,
+                k_alpha=k_alpha,
+                h=h,
+                v_max=speed,
+                v_min=v_min,
+                w_max=w_max,
+                near_radius_m=p.near_radius_m,
+                k_heading=p.k_heading * factors[..., 1],
             )
             shake = innov * tremor_std * torch.randn((*batch, 2), generator=g)
             mem["tremor"] = p.tremor_corr * mem["tremor"] + shake

@@ -7,10 +7,6 @@ import math
 
 import pytest
 import torch
-from tensordict import TensorDict
-from tensordict.nn import TensorDictModule
-from torchrl.envs.utils import check_env_specs
-
 from aopi_torch.envs import (
     DEFAULT_GOAL_BOUNDS,
     GoalSet,
@@ -25,6 +21,9 @@ from aopi_torch.envs import (
     sample_goals,
     wrap_angle,
 )
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from torchrl.envs.utils import check_env_specs
 
 #: a noise-free, error-free robot: closed-form kinematics
 EXACT = SegwayParams(
@@ -54,7 +53,7 @@ def test_check_env_specs(batch):
 
 
 def test_sync_data_collector_random_policy_auto_resets():
-    import torchrl.collectors as collectors
+    from torchrl import collectors
 
     # torchrl 0.15 renamed SyncDataCollector to Collector (sync, single process by default)
     sync_collector = getattr(collectors, "SyncDataCollector", None) or collectors.Collector
@@ -98,7 +97,9 @@ def test_constant_command_straight_at_commanded_speed_exact():
     vel = td["velocity"][0]
     assert torch.allclose(vel[60:, 0], torch.tensor(0.8), atol=1e-3)
     assert torch.allclose(vel[100:, 0], torch.tensor(0.8), atol=1e-5)
-    assert torch.equal(td["pose"][0, :, 1], torch.zeros(120)) and torch.equal(td["pose"][0, :, 2], torch.zeros(120))
+    assert torch.equal(td["pose"][0, :, 1], torch.zeros(120)) and torch.equal(
+        td["pose"][0, :, 2], torch.zeros(120)
+    )
     dx = td["next", "pose"][0, 119, 0] - td["pose"][0, 60, 0]
     assert float(dx) == pytest.approx(0.8 * 60 / 30, rel=1e-3)
     # error-free odometry equals the truth
@@ -118,7 +119,9 @@ def test_constant_command_straight_at_commanded_speed_with_noise():
 @pytest.mark.parametrize("params", [EXACT, SegwayParams()], ids=["exact", "noisy"])
 def test_constant_turn_gives_circle_of_radius_v_over_w(params):
     v, w = 0.6, 0.5  # radius 1.2 m
-    td = rollout(SegwayEnv(seed=0, params=params), const(v, w), GOALS2[:1].expand(16, 3), max_steps=240, seed=1)
+    td = rollout(
+        SegwayEnv(seed=0, params=params), const(v, w), GOALS2[:1].expand(16, 3), max_steps=240, seed=1
+    )
     pose = td["pose"][:, 60:]
     # the instantaneous centre of curvature of a unicycle at (v, ω)
     r = v / w
@@ -161,7 +164,7 @@ def test_action_bounds_respected():
     p = env.params
     assert env.action_spec.space.low[0].tolist() == [p.v_min_mps, -p.w_max_radps]
     assert env.action_spec.space.high[0].tolist() == [p.v_max_mps, p.w_max_radps]
-    big = lambda obs: torch.tensor([[5.0, 9.0], [-5.0, -9.0]]).repeat(4, 1)  # noqa: E731
+    big = lambda obs: torch.tensor([[5.0, 9.0], [-5.0, -9.0]]).repeat(4, 1)
     td = rollout(env, big, GOALS2.repeat(4, 1), max_steps=200, seed=0)
     act = td["action"]
     assert act[0::2, :, 0].max() == p.v_max_mps and act[1::2, :, 0].min() == p.v_min_mps
@@ -212,7 +215,9 @@ def test_env_rollout_and_fast_rollout_share_the_dynamics():
     # with every source of randomness off both paths must give identical trajectories
     env = SegwayEnv(batch_size=[2], seed=0, params=EXACT, max_steps=500)
     env_td = env.reset(TensorDict({"goal": GOALS2}, [2]))
-    slow = env.rollout(80, td_policy(go_to_goal), auto_reset=False, tensordict=env_td, break_when_any_done=False)
+    slow = env.rollout(
+        80, td_policy(go_to_goal), auto_reset=False, tensordict=env_td, break_when_any_done=False
+    )
     fast = rollout(env, go_to_goal, GOALS2, max_steps=80, seed=0)
     n = int(fast["valid"].sum(-1).min())
     assert n > 40
@@ -225,7 +230,9 @@ def test_observation_and_reward_from_odometry_and_truth():
     td = rollout(SegwayEnv(seed=0), go_to_goal, GOALS2, seed=4)
     # (equal up to the last ulp of vectorised vs scalar atan2 kernels)
     assert torch.allclose(td["observation"], positioning_features(td["odom"], td["goal"]), atol=1e-6)
-    assert torch.allclose(td["next", "observation"], positioning_features(td["next", "odom"], td["goal"]), atol=1e-6)
+    assert torch.allclose(
+        td["next", "observation"], positioning_features(td["next", "odom"], td["goal"]), atol=1e-6
+    )
     err = td["goal"] - td["next", "pose"]
     expected = -(err[..., :2].norm(dim=-1) + 0.5 * wrap_angle(err[..., 2]).abs())
     assert torch.allclose(td["reward"][..., 0], expected, atol=1e-5)
@@ -242,7 +249,9 @@ def test_features_match_hand_computed_poses_with_wrapping():
     b2 = math.pi - math.atan(0.1) + 3.0 - 2 * math.pi
     assert torch.allclose(f[:, 1], torch.tensor([math.pi / 4, math.pi - 3.0, b2]), atol=1e-5)
     # heading: π/2; -3-3 = -6 -> 2π-6; 3+3 = 6 -> 6-2π
-    assert torch.allclose(f[:, 2], torch.tensor([math.pi / 2, 2 * math.pi - 6.0, 6.0 - 2 * math.pi]), atol=1e-5)
+    assert torch.allclose(
+        f[:, 2], torch.tensor([math.pi / 2, 2 * math.pi - 6.0, 6.0 - 2 * math.pi]), atol=1e-5
+    )
     assert bool((f[:, 1:].abs() <= math.pi).all())
 
 
@@ -278,7 +287,15 @@ def test_fast_rollout_batched_E_B_and_tensordict_module_policy():
     td = rollout(SegwayEnv(batch_size=[2, 3], seed=0), module, goals, seed=0)
     ref = rollout(SegwayEnv(seed=0), go_to_goal, goals, seed=0)
     assert td.batch_size[:2] == torch.Size([2, 3]) and (td == ref).all()
-    for key in ["observation", "pose", "odom", "goal", ("next", "pose"), ("next", "odom"), ("next", "observation")]:
+    for key in [
+        "observation",
+        "pose",
+        "odom",
+        "goal",
+        ("next", "pose"),
+        ("next", "odom"),
+        ("next", "observation"),
+    ]:
         assert td[key].shape == (2, 3, td.shape[-1], 3)
     assert td["action"].shape[-1] == 2 and td["velocity"].shape[-1] == 2
     assert td["valid"].dtype == torch.bool and final_pose(td).shape == (2, 3, 3)
@@ -317,7 +334,7 @@ def test_goal_set_batched_each_experiment_its_own_order():
     gs = GoalSet.uniform(20, seed=0, num_experiments=3)
     draws = torch.cat([gs.draw(5) for _ in range(4)], dim=1)  # [3, 20, 3]
     assert draws.shape == (3, 20, 3)
-    key = lambda x: x[torch.argsort(x[:, 0])]  # noqa: E731
+    key = lambda x: x[torch.argsort(x[:, 0])]
     for e in range(3):
         assert torch.equal(key(draws[e]), key(gs.all()[0]))
     assert not torch.equal(draws[0], draws[1])
