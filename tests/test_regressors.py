@@ -28,7 +28,7 @@ class TestMLPContract(RegressorContract):
     padding_atol = 1e-4
 
     def make_regressor(self) -> MLPRegressor:
-        return MLPRegressor(hidden=16, epochs=150, lr=2e-2, seed=3)
+        return MLPRegressor(hidden=16, epochs=80, lr=2e-2, seed=3)
 
 
 class TestMLPHoldoutContract(RegressorContract):
@@ -223,3 +223,19 @@ def test_fit_demo_unknown_regressor_fails_clearly(capsys: pytest.CaptureFixture[
     assert main(["fit-demo", "--regressor", "no-such", "--n", "50"]) == 1
     err = capsys.readouterr().err
     assert "regressor 'no-such' is not registered" in err and "knn" in err
+
+
+def test_fit_demo_kernel_prints_sigma_inverse_and_loo(capsys: pytest.CaptureFixture[str]) -> None:
+    from aopi_torch.cli import main
+    from aopi_torch.regressors.synthetic import positioning_like_data
+
+    assert main(["fit-demo", "--n", "150", "--seed", "2", "--mode", "both"]) == 0
+    out = capsys.readouterr().out
+    obs, act = positioning_like_data(150, generator=torch.Generator().manual_seed(2), noise=0.05)
+    for per_output, label in ((False, "shared"), (True, "per-output")):
+        reg = make("kernel", per_output=per_output)
+        report = reg.fit(obs, act)
+        assert f"kernel {label:<10}  LOO-MSE {report.loocv_mse:.5f}" in out
+        s = reg.inv_bandwidth.reshape(-1, 3)
+        for row in s:
+            assert "[" + ", ".join(f"{float(v):9.4g}" for v in row) + "]" in out

@@ -7,9 +7,11 @@ layer is one ``torch.baddbmm``; the loss is the sum of the per-experiment masked
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import math
 import time
+from collections.abc import Iterator
 from typing import Any
 
 import torch
@@ -20,6 +22,23 @@ from .base import FitReport, register
 __all__ = ["MLPRegressor"]
 
 _GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
+# below this many multiply-adds per hidden-layer pass, intra-op threads cost more than they save
+# (measured: a 2-experiment, 40-row fit ran 50x slower on 2 busy cores with 2 threads than with 1)
+_SMALL_WORK = 1 << 22
+
+
+@contextlib.contextmanager
+def _intra_op_threads(n: int) -> Iterator[None]:
+    """Run the block with ``n`` torch intra-op threads, then restore the previous count."""
+    before = torch.get_num_threads()
+    if n == before:
+        yield
+        return
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 def _holdout_rows(mask: torch.Tensor, fraction: float, seed: int) -> torch.Tensor:
@@ -57,6 +76,8 @@ class MLPRegressor:
         holdout: fraction of rows kept out of training to estimate the error (0 = none).
         seed: seed of the initial weights (an explicit ``torch.Generator``; no global state).
         warm_start: continue from the previous fit's weights when shapes allow.
+        num_threads: torch intra-op threads while training; ``None``: 1 for small problems
+            (``E · N · hidden² < 2**22``), else ``torch.get_num_threads()``.
 
     >>> obs = torch.linspace(-1, 1, 30)[:, None].expand(30, 3).contiguous()
     >>> reg = MLPRegressor(hidden=16, epochs=200, seed=0)
@@ -76,6 +97,7 @@ class MLPRegressor:
         holdout: float = 0.0,
         seed: int = 0,
         warm_start: bool = True,
+        num_threads: int | None = None,
     ) -> None:
         if int(hidden) < 1 or int(layers) < 1 or int(epochs) < 0:
             raise ValueError(f"need hidden >= 1, layers >= 1, epochs >= 0; got {hidden}, {layers}, {epochs}")
@@ -89,6 +111,7 @@ class MLPRegressor:
         self.holdout = float(holdout)
         self.seed = int(seed)
         self.warm_start = bool(warm_start)
+        self.num_threads = None if num_threads is None else int(num_threads)
         self._params: list[torch.Tensor] | None = None  # W0, b0, W1, b1, ...; W [E, in, out], b [E, 1, out]
         self._norm: dict[str, torch.Tensor] | None = None
         self._batched = False
@@ -160,12 +183,16 @@ class MLPRegressor:
         for p in params:
             p.requires_grad_(True)
         opt = torch.optim.Adam(params, lr=self.lr, weight_decay=self.weight_decay)
-        for _ in range(self.epochs):
-            opt.zero_grad(set_to_none=True)
-            err = ((self._forward(params, x) - y) ** 2).mean(dim=-1)  # [E, N]
-            loss = ((err * w_train).sum(dim=1) / count).sum()  # sum of independent per-experiment means
-            loss.backward()
-            opt.step()
+        threads = self.num_threads or (
+            1 if e * x.shape[1] * self.hidden**2 < _SMALL_WORK else torch.get_num_threads()
+        )
+        with _intra_op_threads(threads):
+            for _ in range(self.epochs):
+                opt.zero_grad(set_to_none=True)
+                err = ((self._forward(params, x) - y) ** 2).mean(dim=-1)  # [E, N]
+                loss = ((err * w_train).sum(dim=1) / count).sum()  # sum of independent per-experiment means
+                loss.backward()
+                opt.step()
         self._params = [p.detach() for p in params]
         self._norm = {"x_mean": x_mean, "x_std": x_std, "y_mean": y_mean, "y_std": y_std}
         self._batched = inp.batched
@@ -211,6 +238,7 @@ class MLPRegressor:
                 "holdout": self.holdout,
                 "seed": self.seed,
                 "warm_start": self.warm_start,
+                "num_threads": self.num_threads,
             },
             "params": [p.clone() for p in self._params],
             **{key: v.clone() for key, v in self._norm.items()},
@@ -226,6 +254,7 @@ class MLPRegressor:
             float(cfg["holdout"]),
         )
         self.seed, self.warm_start = int(cfg["seed"]), bool(cfg["warm_start"])
+        self.num_threads = None if cfg.get("num_threads") is None else int(cfg["num_threads"])
         self._params = [p.clone() for p in state["params"]]
         self._norm = {key: state[key].clone() for key in ("x_mean", "x_std", "y_mean", "y_std")}
         self._batched = bool(state["batched"])
