@@ -94,25 +94,54 @@ def final_errors(
 # ---------------------------------------------------------------------------------------------- statistics
 
 
-def _t_cdf_upper_half(t: float, df: float, n: int = 4096) -> float:
-    """P(0 < T < t) for t >= 0 by composite Simpson's rule on the density (smooth, so n=4096 is ~1e-12)."""
-    if t == 0.0:
+def _betacf(a: float, b: float, x: float) -> float:
+    """Continued fraction of the regularized incomplete beta function (modified Lentz)."""
+    tiny = 1e-300
+    qab, qap, qam = a + b, a + 1.0, a - 1.0
+    c, d = 1.0, 1.0 - qab * x / qap
+    d = 1.0 / (d if abs(d) > tiny else tiny)
+    h = d
+    for m in range(1, 400):
+        m2 = 2 * m
+        aa = m * (b - m) * x / ((qam + m2) * (a + m2))
+        d = 1.0 + aa * d
+        d = 1.0 / (d if abs(d) > tiny else tiny)
+        c = 1.0 + aa / c
+        c = c if abs(c) > tiny else tiny
+        h *= d * c
+        aa = -(a + m) * (qab + m) * x / ((a + m2) * (qap + m2))
+        d = 1.0 + aa * d
+        d = 1.0 / (d if abs(d) > tiny else tiny)
+        c = 1.0 + aa / c
+        c = c if abs(c) > tiny else tiny
+        delta = d * c
+        h *= delta
+        if abs(delta - 1.0) < 1e-15:
+            break
+    return h
+
+
+def _betainc(a: float, b: float, x: float) -> float:
+    """Regularized incomplete beta ``I_x(a, b)``."""
+    if x <= 0.0:
         return 0.0
-    log_c = math.lgamma((df + 1) / 2) - math.lgamma(df / 2) - 0.5 * math.log(df * math.pi)
-    # substitute x = t·u, u ∈ [0, 1]
-    u = torch.linspace(0.0, 1.0, n + 1, dtype=torch.float64)
-    x = t * u
-    pdf = torch.exp(log_c - (df + 1) / 2 * torch.log1p(x * x / df))
-    w = torch.ones(n + 1, dtype=torch.float64)
-    w[1:-1:2] = 4.0
-    w[2:-1:2] = 2.0
-    return float((w * pdf).sum() * t / (3 * n))
+    if x >= 1.0:
+        return 1.0
+    log_front = math.lgamma(a + b) - math.lgamma(a) - math.lgamma(b) + a * math.log(x) + b * math.log1p(-x)
+    if x < (a + 1.0) / (a + b + 2.0):
+        return math.exp(log_front) * _betacf(a, b, x) / a
+    return 1.0 - math.exp(log_front) * _betacf(b, a, 1.0 - x) / b
+
+
+def _t_upper_tail(t: float, df: float) -> float:
+    """P(T > t) for t >= 0: ``I_{df / (df + t²)}(df / 2, 1 / 2) / 2``."""
+    return 0.5 * _betainc(df / 2.0, 0.5, df / (df + t * t))
 
 
 def t_quantile(p: float, df: float) -> float:
     """The ``p`` quantile of Student's t distribution with ``df`` degrees of freedom (no scipy).
 
-    Inverts the CDF by bisection on a Simpson-integrated density; accurate to ~1e-9.
+    Inverts the CDF (through the regularized incomplete beta function) by bisection; accurate to ~1e-10.
 
     >>> round(t_quantile(0.975, 1), 6)  # Cauchy: tan(π (p - 1/2))
     12.706205
@@ -127,17 +156,17 @@ def t_quantile(p: float, df: float) -> float:
         return 0.0
     if p < 0.5:
         return -t_quantile(1.0 - p, df)
-    target = p - 0.5
+    tail = 1.0 - p
     lo, hi = 0.0, 1.0
-    while _t_cdf_upper_half(hi, df) < target:  # bracket
+    while _t_upper_tail(hi, df) > tail:  # bracket
         lo, hi = hi, hi * 2.0
-    for _ in range(80):
+    for _ in range(200):
         mid = 0.5 * (lo + hi)
-        if _t_cdf_upper_half(mid, df) < target:
+        if _t_upper_tail(mid, df) > tail:
             lo = mid
         else:
             hi = mid
-        if hi - lo < 1e-12 * max(1.0, hi):
+        if hi - lo < 1e-13 * max(1.0, hi):
             break
     return 0.5 * (lo + hi)
 
