@@ -99,6 +99,11 @@ class ScriptedTeacher:
         reset_goal_weight: float = 0.5,
         success_xy_m: float = 1.0,
         success_theta_rad: float = math.pi / 2,
+        advise_successes: bool = True,
+        settle_radius_m: float | None = None,
+        worsen_penalty: float = 0.0,
+        max_advice: int = 1,
+        residual_weight: float = 0.0,
         log: AdviceLog | None = None,
     ) -> None:
         if not 0.0 <= error_rate <= 1.0:
@@ -114,6 +119,11 @@ class ScriptedTeacher:
         self.reset_goal_weight = float(reset_goal_weight)
         self.success_xy_m = float(success_xy_m)
         self.success_theta_rad = float(success_theta_rad)
+        self.advise_successes = bool(advise_successes)
+        self.settle_radius_m = settle_radius_m
+        self.worsen_penalty = float(worsen_penalty)
+        self.max_advice = int(max_advice)
+        self.residual_weight = float(residual_weight)
         self.log = log
         self.generator = torch.Generator().manual_seed(int(seed))
         # the (operator, param) choices, in operator order
@@ -126,17 +136,29 @@ class ScriptedTeacher:
         return self.demonstrator.demonstrate(goals)
 
     def advise(self, rollout: TensorDict, *, run: int) -> TensorDict:
-        """At most one advice per execution of ``rollout [E, B, T]`` (``Advice [K]``, K ≤ E·B)."""
+        """Up to ``max_advice`` non-overlapping advice per execution of ``rollout [E, B, T]``
+        (``Advice [K]``, rows ordered by execution, then by the order they were chosen)."""
         gain, start, stop, total = self.score(rollout)  # [E,B,S,C], [E,B,S] ×2, [E,B]
         E, B, S, C = gain.shape
-        flat = gain.reshape(E, B, S * C)
-        best, arg = flat.max(-1)
-        seg, choice = arg // C, arg % C
-        give = torch.isfinite(best) & (best >= self.min_gain) & (best >= self.min_relative_gain * total)
+        allowed = torch.ones(E, B, S, dtype=torch.bool)
+        if not self.advise_successes:
+            allowed &= self._failed(final_pose_of(rollout), self._goal(rollout)[:, :, 0])[..., None]
+        picks = []  # (give [E,B], seg [E,B], choice [E,B]) per round: a loop over max_advice only
+        for _ in range(self.max_advice):
+            flat = torch.where(allowed[..., None], gain, -math.inf).reshape(E, B, S * C)
+            best, arg = flat.max(-1)
+            seg, choice = arg // C, arg % C
+            give = torch.isfinite(best) & (best >= self.min_gain) & (best >= self.min_relative_gain * total)
+            picks.append((give, seg, choice))
+            st = start.gather(-1, seg[..., None])
+            sp = stop.gather(-1, seg[..., None])
+            allowed &= ~((start < sp) & (stop > st) & give[..., None])
+        give = torch.stack([p[0] for p in picks], -1)  # [E, B, R]
         if not bool(give.any()):
             return empty_advice()
-        exp, goal = give.nonzero(as_tuple=True)
-        seg, choice = seg[exp, goal], choice[exp, goal]
+        exp, goal, r = give.nonzero(as_tuple=True)
+        seg = torch.stack([p[1] for p in picks], -1)[exp, goal, r]
+        choice = torch.stack([p[2] for p in picks], -1)[exp, goal, r]
         st, sp = start[exp, goal, seg], stop[exp, goal, seg]
         if self.error_rate > 0.0:
             length = rollout["valid"][exp, goal].sum(-1)
@@ -158,11 +180,10 @@ class ScriptedTeacher:
         valid = rollout["valid"].to(torch.bool)
         length = valid.sum(-1)  # [E, B]
         pose, act = rollout["pose"], rollout["action"]
-        goal = rollout["goal"]
-        goal = goal if goal.dim() == 4 else goal[:, :, None].expand(E, B, T, 3)
+        goal = self._goal(rollout)
         bounds = self.bounds.to(act.dtype)
         scale = (bounds[:, 1] - bounds[:, 0]) / 2  # [2]
-        ideal = self.demonstrator.ideal_action(pose, goal).to(act.dtype)  # [E, B, T, 2]
+        ideal = self._ideal(pose, goal).to(act.dtype)  # [E, B, T, 2]
 
         def sq_err(a: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
             return (((a - target) / scale) ** 2).sum(-1)
@@ -197,15 +218,32 @@ class ScriptedTeacher:
                 ctx = OperatorContext(**{**base_ctx.__dict__, "param": torch.full((K,), p, dtype=torch.int64)})
                 _, new_act = op(ctx)
                 new_err = (sq_err(new_act.reshape(E, B, S, T, 2), ideal[:, :, None]) * seg).sum(-1)
-                g = base_seg_err - new_err
+                point_gain = (base_err[:, :, None] - sq_err(new_act.reshape(E, B, S, T, 2), ideal[:, :, None]))
+                g = base_seg_err - (1.0 + self.residual_weight) * new_err
+                g = g + self.worsen_penalty * (point_gain.clamp(max=0) * seg).sum(-1)
                 gains[..., c] = torch.where(seg_ok, g, -math.inf)
             elif op.name == "reset_goal":
                 fp_t = fp[:, :, None].expand(E, B, T, 3)
-                relabel_err = sq_err(act, self.demonstrator.ideal_action(pose, fp_t).to(act.dtype)) * valid
-                g = self.reset_goal_weight * base_seg_err - (relabel_err[:, :, None] * seg).sum(-1)
+                relabel_err = sq_err(act, self._ideal(pose, fp_t).to(act.dtype)) * valid
+                g = self.reset_goal_weight * base_seg_err - (1.0 + self.residual_weight) * (
+                    relabel_err[:, :, None] * seg).sum(-1)
                 gains[..., c] = torch.where(seg_ok & far[..., None], g, -math.inf)
             # other observation operators have no scoring rule here: never chosen
         return gains, start, stop, total
+
+    @staticmethod
+    def _goal(rollout: TensorDict) -> torch.Tensor:
+        goal = rollout["goal"]
+        E, B, T = rollout.batch_size
+        return goal if goal.dim() == 4 else goal[:, :, None].expand(E, B, T, 3)
+
+    def _ideal(self, pose: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        """The good controller's action; (0, 0) within settle_radius_m of the goal position."""
+        a = self.demonstrator.ideal_action(pose, goal)
+        if self.settle_radius_m is None:
+            return a
+        near = (pose[..., :2] - goal[..., :2]).norm(dim=-1) < self.settle_radius_m
+        return torch.where(near[..., None], torch.zeros_like(a), a)
 
     def _failed(self, final_pose: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
         e_xy = (final_pose[..., :2] - goal[..., :2]).norm(dim=-1)
