@@ -26,7 +26,7 @@ from pathlib import Path
 
 import torch
 
-__all__ = ["library", "nw_predict", "nw_loo", "SOURCE"]
+__all__ = ["SOURCE", "library", "nw_loo", "nw_predict"]
 
 _log = logging.getLogger(__name__)
 
@@ -183,10 +183,11 @@ int aopi_nw_predict(int64_t E, int64_t B, int64_t N, int64_t P, const float* q, 
 // yhat [E, M, 2] = the prediction with row qidx excluded from the centres, and
 // jac [E, M, 2, 3] = d yhat / d log s (for P = 2 only d yhat_o / d log s[o] is non-zero and stored).
 // d yhat_o / d log s_d = -s_d (E_w[y_o D_d] - E_w[y_o] E_w[D_d]), D_d = (q_d - x_jd)²,
-// accumulated in one online-softmax pass with the self weight masked out.
+// accumulated in one online-softmax pass with the self weight masked out. active [E, P] (or null):
+// groups that are 0 there are skipped (their outputs are 0), so converged problems cost nothing.
 int aopi_nw_loo(int64_t E, int64_t M, int64_t N, int64_t P, const int64_t* qidx, const float* xt,
-                const float* yt, const int64_t* len, const float* s, float* yhat, float* jac,
-                int nthreads) {
+                const float* yt, const int64_t* len, const float* s, const uint8_t* active, float* yhat,
+                float* jac, int nthreads) {
   const int64_t qblocks = (M + QB - 1) / QB;
   run_tasks(E * qblocks, nthreads, [&](int64_t task) {
     const int64_t e = task / qblocks, r0 = (task % qblocks) * QB, nq = std::min(QB, M - r0);
@@ -213,6 +214,7 @@ int aopi_nw_loo(int64_t E, int64_t M, int64_t N, int64_t P, const int64_t* qidx,
         if (self < 0 || self >= n) continue;
         const float q0 = x0[self], q1 = x1[self], q2 = x2[self];
         for (int64_t p = 0; p < P; ++p) {
+          if (active != nullptr && !active[e * P + p]) continue;
           const float* sp = se + p * 3;
           float bm;
           if (self >= j0 && self < j0 + nb) {
@@ -333,7 +335,7 @@ def _build(out: Path) -> bool:
         lib = Path(tmp) / out.name
         for flags in _FLAG_SETS:
             cmd = [cxx, *flags, "-std=c++17", "-shared", "-fPIC", "-pthread", str(src), "-o", str(lib)]
-            res = subprocess.run(cmd, capture_output=True, text=True)
+            res = subprocess.run(cmd, check=False, capture_output=True, text=True)
             if res.returncode == 0:
                 os.replace(lib, out)  # atomic: concurrent builders never see a half-written file
                 return True
@@ -357,10 +359,16 @@ def library() -> ctypes.CDLL | None:
         return None
     i64, ptr, cint = ctypes.c_int64, ctypes.c_void_p, ctypes.c_int
     lib.aopi_nw_predict.argtypes = [i64, i64, i64, i64, ptr, ptr, ptr, ptr, ptr, ptr, cint]
-    lib.aopi_nw_loo.argtypes = [i64, i64, i64, i64, ptr, ptr, ptr, ptr, ptr, ptr, ptr, cint]
+    lib.aopi_nw_loo.argtypes = [i64, i64, i64, i64, ptr, ptr, ptr, ptr, ptr, ptr, ptr, ptr, cint]
     lib.aopi_nw_predict.restype = cint
     lib.aopi_nw_loo.restype = cint
     return lib
+
+
+def _threads(requested: int, work: int) -> int:
+    # below ~1 M kernel pairs a call takes about a millisecond: a second thread's start-up and join
+    # cost more than it saves, and on a loaded machine the join waits for a descheduled thread
+    return 1 if work < (1 << 20) else max(1, requested)
 
 
 def _c(t: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
@@ -380,25 +388,36 @@ def nw_predict(
     out = torch.empty(e, b, 2, dtype=torch.float32)
     lib.aopi_nw_predict(
         e, b, n, p, q.data_ptr(), xt.data_ptr(), yt.data_ptr(), lengths.data_ptr(), s.data_ptr(), out.data_ptr(),
-        threads,
+        _threads(threads, e * b * n * p),
     )
     return out
 
 
 def nw_loo(
-    qidx: torch.Tensor, xt: torch.Tensor, yt: torch.Tensor, lengths: torch.Tensor, s: torch.Tensor, *, threads: int
+    qidx: torch.Tensor,
+    xt: torch.Tensor,
+    yt: torch.Tensor,
+    lengths: torch.Tensor,
+    s: torch.Tensor,
+    *,
+    threads: int,
+    active: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Leave-one-out ``yhat [E, M, 2]`` and ``d yhat / d log s`` ``[E, M, 2, 3]`` for rows ``qidx [E, M]``."""
+    """Leave-one-out ``yhat [E, M, 2]`` and ``d yhat / d log s`` ``[E, M, 2, 3]`` for rows ``qidx [E, M]``.
+
+    ``active [E, P]`` bool (optional): groups to compute; the others come back as zeros.
+    """
     lib = library()
     assert lib is not None
     e, m = qidx.shape
     n, p = xt.shape[-1], s.shape[1]
     xt, yt, s = (_c(t, torch.float32) for t in (xt, yt, s))
     qidx, lengths = _c(qidx, torch.int64), _c(lengths, torch.int64)
+    act = None if active is None else _c(active, torch.uint8)
     yhat = torch.empty(e, m, 2, dtype=torch.float32)
     jac = torch.empty(e, m, 2, 3, dtype=torch.float32)
     lib.aopi_nw_loo(
         e, m, n, p, qidx.data_ptr(), xt.data_ptr(), yt.data_ptr(), lengths.data_ptr(), s.data_ptr(),
-        yhat.data_ptr(), jac.data_ptr(), threads,
+        None if act is None else act.data_ptr(), yhat.data_ptr(), jac.data_ptr(), _threads(threads, e * m * n * p),
     )
     return yhat, jac

@@ -7,7 +7,8 @@ objective: fitting E experiments together gives what E separate fits give.
 
 from __future__ import annotations
 
-from typing import Callable, NamedTuple
+from collections.abc import Callable
+from typing import NamedTuple
 
 import torch
 

@@ -14,7 +14,9 @@ Two numerical paths compute the same quantities: a fused C++ kernel (built on fi
 
 from __future__ import annotations
 
+import contextlib
 import time
+from collections.abc import Iterator
 from typing import Any, Literal
 
 import torch
@@ -28,6 +30,24 @@ __all__ = ["KernelRegressor", "kernel_weights", "loo_terms"]
 
 _CUT = -80.0  # weights below exp(-80) of the largest are exactly 0 (no subnormals; same in C++)
 _PAIRS_PER_CHUNK = 1 << 20  # torch path: query rows per chunk so that E·rows·N stays near this
+
+
+@contextlib.contextmanager
+def _torch_threads(n: int) -> Iterator[None]:
+    """Run torch ops with ``n`` intra-op threads, restoring the previous count afterwards.
+
+    The native fit does many tiny tensor ops between kernel calls; with 2 intra-op threads on a loaded
+    2-core machine each op waits for a descheduled worker (measured: 0.35 s vs 0.06 s for one fit).
+    """
+    old = torch.get_num_threads()
+    if old == n:
+        yield
+        return
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)
 
 
 def kernel_weights(
@@ -110,12 +130,14 @@ def loo_terms(
     *,
     native: bool,
     threads: int = 1,
+    active: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Leave-one-out prediction of rows ``qidx [E, M]`` (-1 = unused) and its Jacobian in ``log s``.
 
     ``x [E, N, 3]``, ``y [E, N, 2]`` with valid rows first (``lengths [E]``), ``log_s [E, P, 3]``;
     returns ``yhat [E, M, 2]`` and ``d yhat / d log s`` ``[E, M, 2, 3]`` (for ``P = 2``, output o's
-    row is its derivative in ``log_s[:, o]``).
+    row is its derivative in ``log_s[:, o]``). ``active [E, P]`` bool: the native kernel may skip
+    the other groups (their entries are then meaningless).
 
     >>> x = torch.tensor([[[0.0, 0, 0], [1.0, 0, 0], [3.0, 0, 0]]])
     >>> y = torch.tensor([[[0.0, 0], [1.0, 0], [3.0, 0]]])
@@ -125,7 +147,7 @@ def loo_terms(
     """
     if native:
         xt, yt = x.transpose(1, 2), y.transpose(1, 2)
-        return nw_loo(qidx, xt, yt, lengths, log_s.exp(), threads=threads)
+        return nw_loo(qidx, xt, yt, lengths, log_s.exp(), threads=threads, active=active)
     q = x.gather(1, qidx.clamp_min(0)[..., None].expand(-1, -1, x.shape[-1]))
     yhat, jac = _torch_terms(q, qidx, x, y, lengths, log_s, need_jac=True)
     assert jac is not None
@@ -185,7 +207,7 @@ class KernelRegressor:
         per_output: bool = False,
         *,
         max_iter: int = 100,
-        tol: float = 1e-4,
+        tol: float = 1e-5,
         max_loo_queries: int | None = 4096,
         inv_bandwidth_bounds: tuple[float, float] = (1e-5, 1e6),
         backend: Literal["auto", "native", "torch"] = "auto",
@@ -214,6 +236,7 @@ class KernelRegressor:
         self._len: torch.Tensor | None = None  # [E]
         self._batched = False
         self._centres: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
+        self._fit_threads: int | None = None  # the caller's torch thread count, kept for the kernel
 
     # ------------------------------------------------------------------ helpers
     @property
@@ -221,7 +244,7 @@ class KernelRegressor:
         return 2 if self.per_output else 1
 
     def _threads(self) -> int:
-        return int(self.num_threads or torch.get_num_threads())
+        return int(self.num_threads or self._fit_threads or torch.get_num_threads())
 
     def _use_native(self, dtype: torch.dtype) -> bool:
         if self.backend == "torch":
@@ -254,9 +277,10 @@ class KernelRegressor:
         log_s: torch.Tensor,
         qidx: torch.Tensor,
         native: bool,
+        active: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """LOO loss ``[E, P]`` and gradient ``[E, P, 3]`` (y already centred)."""
-        yhat, jac = loo_terms(x, y, n, log_s, qidx, native=native, threads=self._threads())
+        """LOO loss ``[E, P]`` and gradient ``[E, P, 3]`` (y already centred; ``active [E, P]`` optional)."""
+        yhat, jac = loo_terms(x, y, n, log_s, qidx, native=native, threads=self._threads(), active=active)
         yhat, jac = yhat.to(x.dtype), jac.to(x.dtype)
         target = y.gather(1, qidx.clamp_min(0)[..., None].expand(-1, -1, 2))
         row_ok = (qidx >= 0) & (n[:, None] >= 2)
@@ -306,7 +330,7 @@ class KernelRegressor:
         dt = x.dtype
         native = self._use_native(dt)
         valid = torch.arange(nmax)[None, :] < n[:, None]
-        mean, std = masked_mean_std(x, valid)
+        _, std = masked_mean_std(x, valid)
         var = std.squeeze(1) ** 2  # [E, 3]
         ymean, _ = masked_mean_std(y, valid)
         yc = torch.where(valid[..., None], y - ymean, torch.zeros((), dtype=dt))
@@ -323,25 +347,31 @@ class KernelRegressor:
 
         def objective(theta: torch.Tensor, active: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
             log_s = theta.view(e, p, 3)
-            want = active.view(e, p).any(1)
+            groups = active.view(e, p)
+            want = groups.any(1)
             if bool(want.all()):
-                f, g = self._loo(x, yc, n, log_s, qidx, native)
+                f, g = self._loo(x, yc, n, log_s, qidx, native, groups)
             else:
                 sel = want.nonzero().squeeze(1)
                 f = torch.zeros(e, p, dtype=dt)
                 g = torch.zeros(e, p, 3, dtype=dt)
-                fs, gs = self._loo(x[sel], yc[sel], n[sel], log_s[sel], qidx[sel], native)
+                fs, gs = self._loo(x[sel], yc[sel], n[sel], log_s[sel], qidx[sel], native, groups[sel])
                 f[sel], g[sel] = fs, gs
             return f.reshape(e * p), g.reshape(e * p, 3)
 
-        res = minimize_bfgs(
-            objective,
-            theta0.reshape(e * p, 3),
-            lo.reshape(e * p, 3),
-            hi.reshape(e * p, 3),
-            max_iter=self.max_iter,
-            tol=self.tol,
-        )
+        self._fit_threads = torch.get_num_threads()
+        try:
+            with _torch_threads(1) if native else contextlib.nullcontext():
+                res = minimize_bfgs(
+                    objective,
+                    theta0.reshape(e * p, 3),
+                    lo.reshape(e * p, 3),
+                    hi.reshape(e * p, 3),
+                    max_iter=self.max_iter,
+                    tol=self.tol,
+                )
+        finally:
+            self._fit_threads = None
         self._log_s = res.x.view(e, p, 3).clone()
         self._x, self._y, self._len = x, y, n
         self._batched = bool(batched)

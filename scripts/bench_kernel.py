@@ -1,0 +1,247 @@
+"""Benchmark KernelRegressor against statsmodels KernelReg(reg_type='lc', bw='cv_ls') (issue 2).
+
+On generated positioning-like data (``aopi_torch.regressors.synthetic.positioning_like_data``):
+
+1. fit time at N=300 and N=900, per-output mode, against statsmodels cv_ls (one output at a time, as
+   it works), and the LOO-MSE of both bandwidth choices computed by ONE function (exact float64
+   leave-one-out; statsmodels' Gaussian kernel exp(-Δ²/(2h²)) means Σ⁻¹ = 1/(2h²));
+2. the shared-mode fit at N=10⁵ (sampled-query LOOCV) in a child process: wall time and peak RSS;
+3. prediction of 4096 queries against 10⁴ and 10⁵ points: kernel pairs / s of the fused kernel, the
+   pure-torch fallback and a plain matmul-expansion baseline, all measured in this run.
+
+Timings are noisy on a shared machine; every speed is also printed as a ratio against a baseline
+measured in the same run. ``--skip-slow`` skips statsmodels at N=900 (about 4 minutes).
+
+    python scripts/bench_kernel.py            # the issue's full measurement
+    python scripts/bench_kernel.py --skip-slow
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # numpy/scipy BLAS threads fight torch's (24 s vs 1 s)
+
+import argparse
+import json
+import resource
+import statistics
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from functools import partial
+from typing import Any
+
+import torch
+
+from aopi_torch.regressors import KernelRegressor
+from aopi_torch.regressors import _kernel_native as native
+from aopi_torch.regressors.kernel import loo_terms
+from aopi_torch.regressors.synthetic import positioning_like_data
+
+THREADS = 2
+
+
+def data(n: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    return positioning_like_data(n, generator=torch.Generator().manual_seed(seed))
+
+
+def loo_mse(obs: torch.Tensor, act: torch.Tensor, inv_bandwidth: torch.Tensor) -> torch.Tensor:
+    """The one LOO-MSE function: exact float64 leave-one-out error per output, ``s [2, 3]`` -> ``[2]``."""
+    x, y = obs.double()[None], act.double()[None]
+    y = y - y.mean(1, keepdim=True)
+    n = x.shape[1]
+    log_s = inv_bandwidth.double().log().view(1, 2, 3)
+    yhat, _ = loo_terms(x, y, torch.tensor([n]), log_s, torch.arange(n)[None], native=False)
+    return ((yhat - y) ** 2).mean(1)[0]
+
+
+def time_it(fn: Callable[[], Any], repeats: int) -> tuple[float, float, Any]:
+    """(median, best) seconds of ``repeats`` calls, and the last result. On a shared machine the best
+    of several runs is the closest to the code's own cost; both are printed."""
+    times, out = [], None
+    for _ in range(repeats):
+        t = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - t)
+    return statistics.median(times), min(times), out
+
+
+def statsmodels_fit(obs: torch.Tensor, act: torch.Tensor) -> tuple[float, torch.Tensor]:
+    from statsmodels.nonparametric.kernel_regression import KernelReg
+
+    x = obs.double().numpy()
+    t = time.perf_counter()
+    bws = []
+    for o in range(act.shape[1]):
+        kr = KernelReg(endog=act[:, o].double().numpy(), exog=x, var_type="ccc", reg_type="lc", bw="cv_ls")
+        bws.append(torch.as_tensor(kr.bw, dtype=torch.float64).abs())
+    return time.perf_counter() - t, torch.stack(bws)  # h [2, 3]
+
+
+def bench_fit(ns: list[int], skip_statsmodels: set[int]) -> dict[str, bool]:
+    ok: dict[str, bool] = {}
+    for n in ns:
+        obs, act = data(n)
+        KernelRegressor(per_output=True).fit(obs, act)  # warm caches
+        t_per, b_per, reg_per = time_it(partial(_fit, obs, act, True), 7)
+        t_sh, b_sh, reg_sh = time_it(partial(_fit, obs, act, False), 7)
+        s_per = reg_per.inv_bandwidth
+        s_sh = reg_sh.inv_bandwidth.expand(2, 3)
+        mse_per, mse_sh = loo_mse(obs, act, s_per), loo_mse(obs, act, s_sh)
+        print(f"fit N={n}: ours per-output {t_per * 1e3:.1f} ms (best {b_per * 1e3:.1f}), "
+              f"shared {t_sh * 1e3:.1f} ms (best {b_sh * 1e3:.1f}) (median of 7)")
+        print(f"  ours per-output Σ⁻¹ = {fmt(s_per)}; shared Σ⁻¹ = {fmt(reg_sh.inv_bandwidth)}")
+        print(f"  LOO-MSE (v, ω; mean): per-output {fmt(mse_per)} {mse_per.mean():.6f}; "
+              f"shared {fmt(mse_sh)} {mse_sh.mean():.6f}  (shared/per-output {mse_sh.mean() / mse_per.mean():.2f}x)")
+        if n in skip_statsmodels:
+            print(f"  statsmodels cv_ls at N={n}: skipped (--skip-slow)")
+            continue
+        t_sm, h = statsmodels_fit(obs, act)
+        s_sm = 0.5 / h**2
+        mse_sm = loo_mse(obs, act, s_sm)
+        speedup = t_sm / t_per
+        ratio = float(mse_per.mean() / mse_sm.mean())
+        print(f"  statsmodels cv_ls (both outputs) {t_sm:.1f} s; h = {fmt(h)} -> Σ⁻¹ = 1/(2h²) = {fmt(s_sm)}")
+        print(f"  statsmodels LOO-MSE (v, ω; mean): {fmt(mse_sm)} {mse_sm.mean():.6f}")
+        print(f"  => N={n} per-output fit {speedup:.0f}x faster than statsmodels (median; {t_sm / b_per:.0f}x "
+              f"best-of-7); LOO-MSE ratio ours/statsmodels = {ratio:.7f} (per output {fmt(mse_per / mse_sm, 7)})")
+        if n == 900:
+            ok["fit N=900 >= 1000x faster than statsmodels"] = speedup >= 1000
+            ok["LOO-MSE N=900 <= 1.0x statsmodels"] = ratio <= 1.0
+    return ok
+
+
+def _fit(obs: torch.Tensor, act: torch.Tensor, per_output: bool) -> KernelRegressor:
+    reg = KernelRegressor(per_output=per_output)
+    reg.fit(obs, act)
+    return reg
+
+
+def fmt(t: torch.Tensor, digits: int = 4) -> str:
+    return "[" + ", ".join(f"{v:.{digits}g}" for v in t.reshape(-1).tolist()) + "]"
+
+
+def large_child(n: int) -> None:
+    """Runs in a subprocess: fit N rows in shared mode, print JSON with time and peak memory."""
+    torch.set_num_threads(THREADS)
+    native.library()
+    obs, act = data(n, seed=1)
+    base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    reg = KernelRegressor()
+    t = time.perf_counter()
+    report = reg.fit(obs, act)
+    seconds = time.perf_counter() - t
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    print(json.dumps({
+        "seconds": seconds, "peak_rss_kib": peak, "before_fit_rss_kib": base,
+        "loocv_mse_sampled": report.loocv_mse, "sampled_queries": report.extra["sampled_queries"],
+        "iterations": report.iterations, "evaluations": report.extra["evaluations"],
+        "inv_bandwidth": reg.inv_bandwidth.tolist(), "backend": report.extra["backend"],
+    }))
+
+
+def bench_large(n: int) -> dict[str, bool]:
+    out = subprocess.run(
+        [sys.executable, __file__, "--child-large", str(n)], capture_output=True, text=True, check=True
+    )
+    r = json.loads(out.stdout.strip().splitlines()[-1])
+    peak_gib = r["peak_rss_kib"] / 2**20
+    grow_gib = (r["peak_rss_kib"] - r["before_fit_rss_kib"]) / 2**20
+    print(f"fit N={n} shared, sampled LOOCV ({r['sampled_queries']} query rows x {n} centres, "
+          f"{r['backend']}): {r['seconds']:.2f} s, {r['iterations']} iterations / {r['evaluations']} evaluations")
+    print(f"  peak RSS of the whole process {peak_gib:.3f} GiB (fit added {grow_gib:.3f} GiB); "
+          f"Σ⁻¹ = {fmt(torch.tensor(r['inv_bandwidth']))}, sampled LOO-MSE {r['loocv_mse_sampled']:.6f}")
+    return {f"fit N={n} <= 60 s": r["seconds"] <= 60, f"fit N={n} peak memory <= 2 GiB": peak_gib <= 2.0}
+
+
+def expansion_predict(q: torch.Tensor, x: torch.Tensor, y: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+    """The plain baseline: logits by the |q|²+|x|²-2q·x matmul expansion, softmax, weights @ y."""
+    out = []
+    xs2 = (x * x * s).sum(1)
+    for c in range(0, q.shape[0], 512):  # 512 x 10⁵ logits = 200 MB at a time
+        qc = q[c : c + 512]
+        qs = qc * s
+        logits = 2 * qs @ x.T - (qs * qc).sum(1, keepdim=True) - xs2[None]
+        out.append(torch.softmax(logits, dim=1) @ y)
+    return torch.cat(out)
+
+
+def bench_predict(ns: list[int], b: int) -> dict[str, bool]:
+    ok = {}
+    for n in ns:
+        obs, act = data(n, seed=2)
+        reg = KernelRegressor(max_loo_queries=2048)
+        reg.fit(obs, act)
+        q = data(b, seed=3)[0]
+        s = reg.inv_bandwidth
+        reps = 3
+        t_nat, b_nat, p_nat = time_it(partial(reg.predict, q), reps)
+        t_exp, b_exp, p_exp = time_it(partial(expansion_predict, q, obs, act, s), reps)
+        state = reg.state_dict()
+        torch_reg = KernelRegressor()
+        torch_reg.load_state_dict({**state, "config": {**state["config"], "backend": "torch"}})
+        sub = 256  # the fallback is slow: time it on a slice of the queries
+        t_tor, _, _ = time_it(partial(torch_reg.predict, q[:sub]), 1)
+        t_tor *= b / sub
+        ref = _exact_predict(q, obs, act, s)
+        pairs = b * n
+        print(f"predict {b} queries x {n} points (Σ⁻¹ = {fmt(s)}, {THREADS} threads):")
+        print(f"  fused native kernel  {t_nat * 1e3:8.1f} ms  {pairs / t_nat / 1e9:6.3f} G pairs/s "
+              f"(best {pairs / b_nat / 1e9:.3f})  "
+              f"max|err| vs float64 {(p_nat.double() - ref).abs().max():.1e}")
+        print(f"  matmul expansion     {t_exp * 1e3:8.1f} ms  {pairs / t_exp / 1e9:6.3f} G pairs/s "
+              f"(best {pairs / b_exp / 1e9:.3f})  "
+              f"max|err| vs float64 {(p_exp.double() - ref).abs().max():.1e}")
+        print(f"  torch fallback path  {t_tor * 1e3:8.1f} ms  {pairs / t_tor / 1e9:6.3f} G pairs/s "
+              f"(timed on {sub} queries)")
+        print(f"  => fused vs expansion {t_exp / t_nat:.1f}x faster; vs torch fallback {t_tor / t_nat:.1f}x")
+        if n == 100_000:
+            ok[f"predict {b}x{n} >= 1 G pairs/s"] = pairs / t_nat >= 1e9
+    return ok
+
+
+def _exact_predict(q: torch.Tensor, x: torch.Tensor, y: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+    out = []
+    for c in range(0, q.shape[0], 256):
+        logits = -(((q[c : c + 256, None, :].double() - x[None].double()) ** 2) * s.double()).sum(-1)
+        out.append(torch.softmax(logits, dim=1) @ y.double())
+    return torch.cat(out)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--skip-slow", action="store_true", help="skip statsmodels cv_ls at N=900 (~4 min)")
+    ap.add_argument("--large-n", type=int, default=100_000, help="rows of the sampled shared-mode fit")
+    ap.add_argument("--queries", type=int, default=4096, help="prediction queries")
+    ap.add_argument("--child-large", type=int, default=None, help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.child_large is not None:
+        large_child(args.child_large)
+        return
+    torch.set_num_threads(THREADS)
+    t = time.perf_counter()
+    lib = native.library()
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; native kernel "
+          f"{'available' if lib is not None else 'UNAVAILABLE (torch fallback)'} "
+          f"(load/build {time.perf_counter() - t:.2f} s)")
+    ok: dict[str, bool] = {}
+    ok |= bench_fit([300, 900], {900} if args.skip_slow else set())
+    for n in (3000, 10_000):
+        obs, act = data(n)
+        for po in (True, False):
+            t_fit, _, reg = time_it(partial(_fit, obs, act, po), 3)
+            sampled = n > 4096
+            print(f"fit N={n} {'per-output' if po else 'shared'}: {t_fit:.3f} s (median of 3"
+                  f"{', sampled LOOCV 4096 rows' if sampled else ''}); LOO-MSE "
+                  f"{reg.loocv_mse(obs, act, max_queries=4096 if sampled else None):.6f}")
+    ok |= bench_large(args.large_n)
+    ok |= bench_predict([10_000, 100_000], args.queries)
+    print("targets:")
+    for name, passed in ok.items():
+        print(f"  {'PASS' if passed else 'MISS'}  {name}")
+
+
+if __name__ == "__main__":
+    main()
