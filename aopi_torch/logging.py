@@ -102,6 +102,15 @@ class TensorBoardLogger:
 
                 plt.close(fig)
 
+    def images(self, tag: str, images: torch.Tensor, step: int | torch.Tensor, *, mask: Any = None) -> None:
+        """Write ``images[e]`` (``uint8 [E, 3, H, W]``) into experiment ``e``'s run; ``mask [E]`` skips."""
+        if not self._writers:
+            return
+        keep = [True] * len(self._writers) if mask is None else [bool(m) for m in torch.as_tensor(mask).flatten()]
+        for e, (w, st) in enumerate(zip(self._writers, self._steps(step))):
+            if keep[e]:
+                w.add_image(tag, images[e], global_step=st, dataformats="CHW")
+
     def hparams(self, hparams: Sequence[Mapping[str, Any]], metrics: Sequence[Mapping[str, float]]) -> None:
         """Write the HPARAMS plugin entry of each experiment into its own run folder (one event file)."""
         if not self._writers:

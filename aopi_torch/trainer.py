@@ -434,16 +434,10 @@ class Trainer:
         for key, v in scores.items():
             log.scalars(f"eval/{key}", v, run, mask=who)
         if self.path_figures:
-            from .figures import ground_paths_figure
+            from .figures import ground_paths_image
 
-            figs = {}
-            for e in who.nonzero().flatten().tolist():  # figures: I/O, one per experiment
-                name = log.run_names[e]
-                figs[e] = ground_paths_figure(
-                    ro["pose"][e], ro["valid"][e], goals[e], errs.success[e],
-                    title=f"{name}, run {int(run[e])}: success {float(scores['success_rate'][e]):.0%}",
-                )
-            log.figure("eval/ground_paths", figs, run)
+            imgs = ground_paths_image(ro["pose"], ro["valid"], goals, errs.success)
+            log.images("eval/ground_paths", imgs, run, mask=who)
 
     # ---------------------------------------------------------------------------------------- run
     def run(self) -> TrainResult:

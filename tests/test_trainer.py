@@ -1,0 +1,283 @@
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from aopi_torch import Dataset, Source
+from aopi_torch.config import TrainConfig
+from aopi_torch.f3mrp import empty_advice, make_advice
+from aopi_torch.logging import TensorBoardLogger
+from aopi_torch.operators import POSITIONING
+from aopi_torch.regressors import REGRESSORS, FitReport, register
+from aopi_torch.reproduce import build_summary, reproduce
+from aopi_torch.trainer import Trainer, experiment_names, load_policy, make_teacher, save_result
+
+SMALL = dict(num_demos=3, num_test_goals=6, eval_every=2, regressor="knn", max_steps=240)
+
+
+@pytest.fixture(scope="module")
+def small_run():
+    cfg = TrainConfig(seeds=[0, 1], practice_runs={"fb": 3, "fb_h": 3, "m_demo": 2}, fb_h_demo_runs=1, **SMALL)
+    return Trainer(cfg, path_figures=False).run()
+
+
+def _rows(result, variant, seed):
+    e = result.experiments.index((variant, seed))
+    n = int(result.dataset.length[e])
+    d = result.dataset.data[e, :n]
+    return {k: d[k] for k in ("observation", "action", "source", "run", "operator", "step")}
+
+
+def test_each_variant_adds_points_with_its_provenance(small_run):
+    for seed in (0, 1):
+        base, fb, fbh, md = (_rows(small_run, v, seed) for v in ("base", "fb", "fb_h", "m_demo"))
+        # base: demonstrations only
+        assert bool((base["source"] == Source.DEMO).all()) and bool((base["run"] == 0).all())
+        # fb: after the demonstrations only corrections, each tagged with the operator that made it
+        later = fb["run"] > 0
+        assert bool(later.any())
+        assert bool((fb["source"][later] == Source.CORRECTION).all())
+        assert bool((fb["operator"][later] >= 0).all()) and bool((fb["operator"][later] < len(POSITIONING)).all())
+        assert bool((fb["source"][~later] == Source.DEMO).all())
+        # m_demo: only whole demonstrations, no operator
+        later = md["run"] > 0
+        assert bool((md["source"][later] == Source.MORE_DEMO).all()) and bool((md["operator"][later] == -1).all())
+        assert set(md["run"][later].tolist()) == {1, 2}
+        # fb_h: more demonstration for its first run, then corrections only
+        assert bool((fbh["source"][fbh["run"] == 1] == Source.MORE_DEMO).all())
+        assert bool((fbh["source"][fbh["run"] > 1] == Source.CORRECTION).all())
+        assert bool((fbh["run"] > 1).any())
+
+
+def test_variants_of_a_seed_share_demonstrations_and_fb_h_is_seeded_with_m_demo(small_run):
+    for seed in (0, 1):
+        base, fb, fbh, md = (_rows(small_run, v, seed) for v in ("base", "fb", "fb_h", "m_demo"))
+        n0 = base["observation"].shape[0]
+        for other in (fb, fbh, md):
+            assert torch.equal(other["observation"][:n0], base["observation"])
+            assert torch.equal(other["action"][:n0], base["action"])
+        # after fb_h_demo_runs = 1, fb_h's D is exactly m_demo's D after one run
+        k = int((md["run"] <= 1).sum())
+        assert k > n0
+        for key in ("observation", "action", "source", "run"):
+            assert torch.equal(fbh[key][:k], md[key][:k])
+
+
+def test_sizes_added_and_practice_runs_are_consistent(small_run):
+    r = small_run
+    assert r.practice_runs.tolist() == [0, 0, 3, 3, 3, 3, 2, 2]
+    assert torch.equal(r.sizes[:, -1], r.dataset.length)
+    assert torch.equal(r.added.sum((1, 2)), r.dataset.length)
+    assert torch.equal(r.added.sum(1), r.dataset.counts_by_source())
+    # experiments stop adding after their last practice run
+    md = r.index("m_demo")
+    assert bool((r.added[md, 3:].sum() == 0).all()) and bool((r.added[md, 1:3].sum(-1) > 0).all())
+    # the last evaluation is everyone's final policy, after its own number of practice runs
+    assert torch.equal(r.curve_run[:, -1], r.practice_runs)
+    assert bool(r.curve_mask[:, -1].all())
+    assert torch.equal(r.final["dataset_size"], r.dataset.length.float())
+    for v in r.final.values():
+        assert v.shape == (8,)
+    assert bool(((r.final["success_rate"] >= 0) & (r.final["success_rate"] <= 1)).all())
+
+
+class _Recorder:
+    """Wraps a teacher and records the rollout shapes it was asked about."""
+
+    def __init__(self, inner):
+        self.inner = inner
+        self.shapes = []
+        self.operators = inner.operators
+
+    def advise(self, rollout, *, run):
+        self.shapes.append((run, tuple(rollout.batch_size[:2])))
+        return self.inner.advise(rollout, run=run)
+
+    def demonstrate(self, goals):
+        return self.inner.demonstrate(goals)
+
+
+@pytest.mark.parametrize("goals_per_round", [1, 3])
+def test_rounds_with_one_and_several_goals(goals_per_round):
+    cfg = TrainConfig(seeds=[4], variants=["fb", "m_demo"], practice_runs={"fb": 2, "m_demo": 2},
+                      goals_per_round=goals_per_round, **SMALL)
+    teacher = _Recorder(make_teacher("scripted", seed=1))
+    trainer = Trainer(cfg, teacher=teacher, path_figures=False)
+    result = trainer.run()
+    # only the fb experiment's B executions were shown to the teacher, every round
+    assert teacher.shapes == [(1, (1, goals_per_round)), (2, (1, goals_per_round))]
+    # practice goals are drawn without replacement: every round uses new ones
+    used = trainer.goal_sets.practice[0, : 2 * goals_per_round]
+    assert torch.unique(used, dim=0).shape[0] == 2 * goals_per_round
+    # m_demo adds the B demonstrations of each round
+    md = _rows(result, "m_demo", 4)
+    steps = md["step"][md["run"] == 1]
+    assert int((steps == 0).sum()) == goals_per_round  # one trace start per demonstrated goal
+
+
+def test_same_seeds_give_identical_summary():
+    cfg = TrainConfig(seeds=[2, 5], variants=["base", "fb"], practice_runs={"fb": 2}, **SMALL)
+    a = json.dumps(build_summary(Trainer(cfg, path_figures=False).run()))
+    b = json.dumps(build_summary(Trainer(cfg, path_figures=False).run()))
+    assert a == b
+    c = json.dumps(build_summary(Trainer(TrainConfig(seeds=[2, 6], variants=["base", "fb"],
+                                                     practice_runs={"fb": 2}, **SMALL), path_figures=False).run()))
+    assert c != a
+
+
+# ---- the README's plug-in examples ---------------------------------------------------------------------
+
+
+class StopAtTheEnd:
+    """A custom teacher (README example): after every execution, advise "stop all motion" over its last
+    quarter; demonstrations come from the scripted demonstrator."""
+
+    operators = POSITIONING
+
+    def __init__(self, demonstrator):
+        self.demonstrator = demonstrator
+
+    def advise(self, rollout, *, run):
+        E, B, T = rollout.batch_size
+        length = rollout["valid"].sum(-1)  # [E, B]
+        exp, goal = torch.meshgrid(torch.arange(E), torch.arange(B), indexing="ij")
+        return make_advice(exp=exp.flatten(), goal_idx=goal.flatten(), operator=8,
+                           start=(length * 3 // 4).flatten(), stop=length.flatten())
+
+    def demonstrate(self, goals):
+        return self.demonstrator.demonstrate(goals)
+
+
+class MeanAction:
+    """A custom regressor (README example): predicts each experiment's mean action."""
+
+    def fit(self, obs, act=None, **kw):
+        ds = obs  # the trainer hands over its Dataset
+        w = ds.mask().float()[..., None]
+        self.mean = (ds.action * w).sum(1) / w.sum(1)  # [E, 2]
+        return FitReport(loocv_mse=torch.zeros(ds.num_experiments))
+
+    def predict(self, obs):
+        return self.mean[:, None, :].expand(*obs.shape[:-1], 2)
+
+    def state_dict(self):
+        return {"mean": self.mean}
+
+    def load_state_dict(self, state):
+        self.mean = state["mean"]
+
+
+def test_custom_teacher_and_custom_regressor_plug_in():
+    from aopi_torch.teachers.demonstrator import Demonstrator
+
+    name = "mean_action_test"
+    register(name)(MeanAction)
+    try:
+        cfg = TrainConfig(seeds=[0], variants=["fb"], practice_runs={"fb": 2}, **{**SMALL, "regressor": name})
+        result = Trainer(cfg, teacher=StopAtTheEnd(Demonstrator(seed=0)), path_figures=False).run()
+    finally:
+        REGRESSORS.remove(name)
+    rows = _rows(result, "fb", 0)
+    later = rows["run"] > 0
+    assert bool(later.any())
+    assert bool((rows["operator"][later] == 8).all())
+    assert bool((rows["action"][later] == 0).all())  # "stop all motion" zeroes both speeds
+    assert result.operator_counts[0, 1:, 8].tolist() == [1, 1]
+
+
+class Silent:
+    operators = POSITIONING
+
+    def __init__(self, demonstrator):
+        self.demonstrator = demonstrator
+
+    def advise(self, rollout, *, run):
+        return empty_advice()
+
+    def demonstrate(self, goals):
+        return self.demonstrator.demonstrate(goals)
+
+
+def test_plateau_stop_freezes_an_experiment():
+    from aopi_torch.teachers.demonstrator import Demonstrator
+
+    cfg = TrainConfig(seeds=[0, 1], variants=["fb"], practice_runs={"fb": 6}, plateau_patience=1,
+                      **{**SMALL, "eval_every": 1})
+    result = Trainer(cfg, teacher=Silent(Demonstrator(seed=0)), path_figures=False).run()
+    # a teacher that never advises never improves the policy: each experiment stops at its first
+    # evaluation that does not beat run 0 (same data, so the policy is unchanged)
+    assert bool((result.practice_runs < 6).all())
+    for e in range(2):
+        n = int(result.practice_runs[e])
+        evaluated = result.curve_run[e][result.curve_mask[e]].tolist()
+        assert evaluated == list(range(n + 1)) + [n]  # nothing after the stop but the final evaluation
+    assert torch.equal(result.dataset.length, result.sizes[:, 0])
+
+
+def test_tensorboard_tags_and_run_folders(tmp_path):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    cfg = TrainConfig(seeds=[0], variants=["base", "fb"], practice_runs={"fb": 2},
+                      **{**SMALL, "regressor": "kernel", "regressor_kwargs": {"max_iter": 10}})
+    names = experiment_names(cfg.variants, cfg.seeds)
+    with TensorBoardLogger(tmp_path, names) as log:
+        Trainer(cfg, logger=log).run()
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(names)
+    acc = EventAccumulator(str(tmp_path / "fb-seed0"), size_guidance={"images": 0})
+    acc.Reload()
+    tags = set(acc.Tags()["scalars"])
+    want = {"eval/success_rate", "eval/pos_error_m", "eval/heading_error_rad", "data/size", "data/added",
+            "fit/loocv_mse", "fit/inv_bandwidth/0", "fit/inv_bandwidth/1", "fit/inv_bandwidth/2"}
+    want |= {f"teacher/operator/{op.name}" for op in POSITIONING}
+    assert want <= tags
+    assert "eval/ground_paths" in acc.Tags()["images"]
+    assert [e.step for e in acc.Scalars("data/size")] == [0, 1, 2]
+    assert [e.step for e in acc.Scalars("eval/success_rate")] == [0, 2]  # run 0 and the final policy
+    base = EventAccumulator(str(tmp_path / "base-seed0"))
+    base.Reload()
+    assert [e.step for e in base.Scalars("eval/success_rate")] == [0, 0]
+
+
+def test_save_and_load_policy_round_trip(tmp_path, small_run):
+    save_result(small_run, tmp_path / "run")
+    saved = load_policy(tmp_path / "run")
+    assert saved.config == small_run.config
+    assert torch.equal(saved.dataset.length, small_run.dataset.length)
+    obs = torch.rand(8, 5, 3, generator=torch.Generator().manual_seed(0)) * torch.tensor([4.0, 1.0, 1.0])
+    assert torch.equal(saved.regressor.predict(obs), small_run.regressor.predict(obs))
+    with pytest.raises(ValueError, match="not a saved training run"):
+        load_policy(tmp_path)
+
+
+def test_reproduce_writes_summary_schema_and_figures(tmp_path):
+    cfg = TrainConfig(seeds=[0, 1], practice_runs={"fb": 2, "fb_h": 2, "m_demo": 2}, fb_h_demo_runs=1, **SMALL)
+    summary, _ = reproduce(cfg, out_dir=tmp_path, path_figures=False)
+    on_disk = json.loads((tmp_path / "summary.json").read_text())
+    assert on_disk == json.loads(json.dumps(summary))
+    assert on_disk["seeds"] == [0, 1] and on_disk["config"]["num_demos"] == 3
+    assert set(on_disk["policies"]) == {"base", "fb", "fb_h", "m_demo"}
+    for name, p in on_disk["policies"].items():
+        for key in ("success_rate", "pos_error_m", "heading_error_rad", "dataset_size"):
+            stat = p[key]
+            assert set(stat) == {"mean", "ci95", "per_seed"} and len(stat["per_seed"]) == 2
+            lo, hi = stat["ci95"]
+            assert lo <= stat["mean"] <= hi
+            assert stat["mean"] == pytest.approx(sum(stat["per_seed"]) / 2)
+        assert p["practice_runs"] == (0 if name == "base" else 2)
+        runs = [c["run"] for c in p["curve"]]
+        assert runs == ([0] if name == "base" else [0, 2])
+        assert p["curve"][-1]["success_rate"] == pytest.approx(p["success_rate"]["mean"])
+        assert set(p["curve"][0]) == {"run", "success_rate", "pos_error_m", "heading_error_rad", "dataset_size"}
+    for fig in ("fig4_final_errors.png", "fig5_intermediate_errors.png", "fig6_dataset_growth.png"):
+        assert (tmp_path / fig).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.slow
+def test_feedback_beats_base_by_20_points_over_3_seeds():
+    cfg = TrainConfig(seeds=[0, 1, 2], variants=["base", "fb"], num_test_goals=100, eval_every=100)
+    result = Trainer(cfg, path_figures=False).run()
+    base = result.final["success_rate"][result.index("base")].mean()
+    fb = result.final["success_rate"][result.index("fb")].mean()
+    assert float(fb - base) >= 0.20, f"fb {float(fb):.0%} vs base {float(base):.0%}"
