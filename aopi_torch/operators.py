@@ -185,6 +185,11 @@ def _mean_abs(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return (x.abs() * mask).sum(-1) / _count(mask)
 
 
+def _mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Σ_Φ x_t / n, [K, T] → [K]."""
+    return (x * mask).sum(-1) / _count(mask)
+
+
 def _ramp(mask: torch.Tensor) -> torch.Tensor:
     """r_t = (rank of t in Φ) / n ∈ (0, 1] on the segment, 0 elsewhere; [K, T]."""
     rank = torch.cumsum(mask.to(torch.float32), dim=-1)
@@ -211,21 +216,33 @@ def _finish(ctx: OperatorContext, v: torch.Tensor, w: torch.Tensor) -> tuple[tor
 
 def make_positioning_operators(
     *,
-    smooth_factor: float = 0.25,
-    accel_ramp: float = 0.5,
-    tightness_factor: float = 0.25,
-    turn_radius_m: float = 1.0,
+    turn_radius_m: float = 2.0,
     turn_fraction: float = 0.25,
+    rot_factor: float = 0.5,
+    rot_floor: float = 0.2,
+    speed_factor: float = 0.25,
+    speed_floor: float = 0.2,
+    accel_ramp: float = 2.0,
+    tightness_factor: float = 0.25,
 ) -> tuple[Operator, ...]:
     """The nine positioning operators of Table 1 (index = Table 1 number), with tunable amounts.
 
-    smooth_factor δ (ops 3, 5), accel_ramp ρ (op 6), tightness_factor τ (op 7), and the turn rate of
-    op 2: ``max(|v|̄ / turn_radius_m, turn_fraction · ω_max)``.
+    Turning amount of op 2: ``max(|v|̄ / turn_radius_m, turn_fraction · ω_max)``; of op 3:
+    ``max(rot_factor · |ω|̄, rot_floor · ω_max)``; speed amount of ops 5 and 6:
+    ``Δv = max(speed_factor · |v|̄, speed_floor · v_max)`` (op 6 ramps in ``accel_ramp · Δv``); op 7 scales by ``1 ± tightness_factor``. The action corrections add to the executed values
+    (they keep the shape of the executed command over the segment) rather than replace them.
 
     >>> [op.name for op in make_positioning_operators()][:3]
     ['reset_goal', 'no_turning', 'start_turning']
     """
-    d, rho, tau, radius, frac = smooth_factor, accel_ramp, tightness_factor, turn_radius_m, turn_fraction
+    radius, frac, d_w, f_w = turn_radius_m, turn_fraction, rot_factor, rot_floor
+    d_v, f_v, rho, tau = speed_factor, speed_floor, accel_ramp, tightness_factor
+
+    def w_max(ctx: OperatorContext) -> torch.Tensor:
+        return torch.maximum(ctx.bounds[1, 1].abs(), ctx.bounds[1, 0].abs())
+
+    def v_max(ctx: OperatorContext) -> torch.Tensor:
+        return torch.maximum(ctx.bounds[0, 1].abs(), ctx.bounds[0, 0].abs())
 
     def reset_goal(ctx: OperatorContext) -> tuple[torch.Tensor, torch.Tensor]:
         g = ctx.final_pose[:, None, :].expand_as(ctx.odom)
@@ -237,30 +254,34 @@ def make_positioning_operators(
         return _finish(ctx, v, torch.zeros_like(v))
 
     def start_turning(ctx: OperatorContext) -> tuple[torch.Tensor, torch.Tensor]:
-        v = ctx.action[..., 0]
-        w_max = torch.maximum(ctx.bounds[1, 1].abs(), ctx.bounds[1, 0].abs())
-        rate = torch.maximum(_mean_abs(v, ctx.mask) / radius, frac * w_max)  # [K]
+        v, w = ctx.action[..., 0], ctx.action[..., 1]
+        rate = torch.maximum(_mean_abs(v, ctx.mask) / radius, frac * w_max(ctx))  # [K]
         s = _sign(ctx.param, positive_index=1)  # cw = 0 → −, ccw = 1 → +
-        return _finish(ctx, v, (s * rate)[:, None].expand_as(v))
+        return _finish(ctx, v, w + (s * rate)[:, None])
 
     def smooth_rotational_speed(ctx: OperatorContext) -> tuple[torch.Tensor, torch.Tensor]:
         v, w = ctx.action[..., 0], ctx.action[..., 1]
         s = _sign(ctx.param, positive_index=1)
-        return _finish(ctx, v, w * (1.0 + s * d)[:, None])
+        direction = torch.where(_mean(w, ctx.mask) < 0, -1.0, 1.0)  # the segment's turning direction
+        amount = torch.maximum(d_w * _mean_abs(w, ctx.mask), f_w * w_max(ctx))
+        return _finish(ctx, v, w + (s * direction * amount)[:, None])
 
     def no_translation(ctx: OperatorContext) -> tuple[torch.Tensor, torch.Tensor]:
         w = ctx.action[..., 1]
         return _finish(ctx, torch.zeros_like(w), w)
 
+    def speed_amount(ctx: OperatorContext) -> torch.Tensor:
+        return torch.maximum(d_v * _mean_abs(ctx.action[..., 0], ctx.mask), f_v * v_max(ctx))  # [K]
+
     def smooth_translational_speed(ctx: OperatorContext) -> tuple[torch.Tensor, torch.Tensor]:
         v, w = ctx.action[..., 0], ctx.action[..., 1]
         s = _sign(ctx.param, positive_index=1)
-        return _finish(ctx, v * (1.0 + s * d)[:, None], w)
+        return _finish(ctx, v + (s * speed_amount(ctx))[:, None], w)
 
     def translational_acceleration(ctx: OperatorContext) -> tuple[torch.Tensor, torch.Tensor]:
         v, w = ctx.action[..., 0], ctx.action[..., 1]
         s = _sign(ctx.param, positive_index=1)
-        amount = s * rho * _mean_abs(v, ctx.mask)  # [K]
+        amount = s * rho * speed_amount(ctx)  # [K]: the ramp's height at the segment's end
         return _finish(ctx, v + amount[:, None] * _ramp(ctx.mask), w)
 
     def turn_tightness(ctx: OperatorContext) -> tuple[torch.Tensor, torch.Tensor]:
@@ -279,15 +300,18 @@ def make_positioning_operators(
         Operator("no_turning", "action", (), no_turning,
                  "No turning: (v'_t, ω'_t) = (v_t, 0)."),
         Operator("start_turning", "action", ("cw", "ccw"), start_turning,
-                 f"Start turning: ω'_t = ±max(|v|̄ / {radius} m, {frac}·ω_max) (cw −, ccw +); v'_t = v_t."),
+                 f"Start turning: ω'_t = ω_t ± max(|v|̄ / {radius} m, {frac}·ω_max) (cw −, ccw +); v'_t = v_t."),
         Operator("smooth_rotational_speed", "action", ("dec", "inc"), smooth_rotational_speed,
-                 f"Smooth rotational speed: ω'_t = (1 ± {d})·ω_t (dec −, inc +); v'_t = v_t."),
+                 f"Smooth rotational speed: ω'_t = ω_t ± sgn(ω̄)·max({d_w}·|ω|̄, {f_w}·ω_max) (dec −, inc +; "
+                 "sgn(ω̄) the segment's turning direction, + when ω̄ = 0); v'_t = v_t."),
         Operator("no_translation", "action", (), no_translation,
                  "No translation: (v'_t, ω'_t) = (0, ω_t)."),
         Operator("smooth_translational_speed", "action", ("dec", "inc"), smooth_translational_speed,
-                 f"Smooth translational speed: v'_t = (1 ± {d})·v_t (dec −, inc +); ω'_t = ω_t."),
+                 f"Smooth translational speed: v'_t = v_t ± Δv, Δv = max({d_v}·|v|̄, {f_v}·v_max) (dec −, inc +); "
+                 "ω'_t = ω_t."),
         Operator("translational_acceleration", "action", ("dec", "inc"), translational_acceleration,
-                 f"Translational [ac/de]celeration: v'_t = v_t ± {rho}·|v|̄·r_t (dec −, inc +); ω'_t = ω_t."),
+                 f"Translational [ac/de]celeration: v'_t = v_t ± {rho}·Δv·r_t, Δv as op 5 (dec −, inc +); "
+                 "ω'_t = ω_t."),
         Operator("turn_tightness", "action", ("less", "more"), turn_tightness,
                  f"Turn tightness: v'_t = (1 ∓ {tau})·v_t, ω'_t = (1 ± {tau})·ω_t (less: v up, ω down; "
                  "more: ω up, v down)."),

@@ -42,18 +42,19 @@ def context(param: int, *, v=V, w=W, mask=MASK, bounds=WIDE, k: int = 1) -> Oper
     )
 
 
-# (operator, param) → expected (v, ω) at the two segment points, by the docstring formulas
+# (operator, param) → expected (v, ω) at the two segment points, by the docstring formulas (bounds ±1):
+# |v|̄ = 0.4, |ω|̄ = 0.2, ω̄ = 0.1 > 0; Δv = max(0.25·0.4, 0.2·1) = 0.2; op 3 amount max(0.5·0.2, 0.2) = 0.2
 EXPECTED = {
     (1, 0): [(0.6, 0.0), (0.2, 0.0)],
-    (2, 0): [(0.6, -0.4), (0.2, -0.4)],  # cw: −max(|v|̄/1 m, 0.25·ω_max) = −max(0.4, 0.25)
-    (2, 1): [(0.6, 0.4), (0.2, 0.4)],
-    (3, 0): [(0.6, 0.225), (0.2, -0.075)],  # ω·0.75
-    (3, 1): [(0.6, 0.375), (0.2, -0.125)],  # ω·1.25
+    (2, 0): [(0.6, 0.05), (0.2, -0.35)],  # cw: ω − max(|v|̄/2 m, 0.25·ω_max) = ω − 0.25
+    (2, 1): [(0.6, 0.55), (0.2, 0.15)],
+    (3, 0): [(0.6, 0.1), (0.2, -0.3)],  # ω − sgn(ω̄)·0.2
+    (3, 1): [(0.6, 0.5), (0.2, 0.1)],
     (4, 0): [(0.0, 0.3), (0.0, -0.1)],
-    (5, 0): [(0.45, 0.3), (0.15, -0.1)],  # v·0.75
-    (5, 1): [(0.75, 0.3), (0.25, -0.1)],  # v·1.25
-    (6, 0): [(0.5, 0.3), (0.0, -0.1)],  # v − 0.5·|v|̄·r, r = 1/2, 1
-    (6, 1): [(0.7, 0.3), (0.4, -0.1)],  # v + 0.5·|v|̄·r
+    (5, 0): [(0.4, 0.3), (0.0, -0.1)],  # v − Δv
+    (5, 1): [(0.8, 0.3), (0.4, -0.1)],  # v + Δv
+    (6, 0): [(0.4, 0.3), (-0.2, -0.1)],  # v − 2·Δv·r, r = 1/2, 1
+    (6, 1): [(0.8, 0.3), (0.6, -0.1)],  # v + 2·Δv·r
     (7, 0): [(0.75, 0.225), (0.25, -0.075)],  # less: v·1.25, ω·0.75
     (7, 1): [(0.45, 0.375), (0.15, -0.125)],  # more: v·0.75, ω·1.25
     (8, 0): [(0.0, 0.0), (0.0, 0.0)],
@@ -85,10 +86,18 @@ def test_action_operator_closed_form(op: int, param: int):
     torch.testing.assert_close(obs, ctx.observation)
 
 
-def test_start_turning_uses_fraction_of_max_rate_when_slow():
-    ctx = context(1, v=[0.0, 0.1, 0.1, 0.0], bounds=[[-1.0, 1.0], [-2.0, 2.0]])
+def test_amounts_follow_the_executed_values():
+    # fast segment: start turning adds |v|̄ / 2 m = 1.5 / 2 (> 0.25 · ω_max)
+    ctx = context(1, v=[0.0, 1.5, 1.5, 0.0], w=[0.0, 0.0, 0.0, 0.0], bounds=[[-3.0, 3.0], [-2.0, 2.0]])
     _, act = apply_operators(POSITIONING, torch.tensor([2]), ctx)
-    torch.testing.assert_close(act[0, 1:3, 1], torch.tensor([0.5, 0.5]))  # 0.25 · ω_max = 0.5 > 0.1
+    torch.testing.assert_close(act[0, 1:3, 1], torch.tensor([0.75, 0.75]))
+    # op 5 dec takes 0.25·|v|̄ = 0.225 (> 0.2·v_max) off
+    _, act = apply_operators(POSITIONING, torch.tensor([5]), context(0, v=[0.0, 0.9, 0.9, 0.0]))
+    torch.testing.assert_close(act[0, 1:3, 0], torch.tensor([0.675, 0.675]))
+    # a clockwise segment: "inc" turns it harder clockwise, by 0.5·|ω|̄ = 0.5
+    ctx = context(1, w=[0.0, -1.0, -1.0, 0.0], bounds=[[-1.0, 1.0], [-2.0, 2.0]])
+    _, act = apply_operators(POSITIONING, torch.tensor([3]), ctx)
+    torch.testing.assert_close(act[0, 1:3, 1], torch.tensor([-1.5, -1.5]))
 
 
 def test_reset_goal_recomputes_observations_at_the_reached_pose():
@@ -120,7 +129,7 @@ def test_corrected_actions_stay_in_bounds():
     assert bool((new[..., 0] >= -0.3).all() and (new[..., 0] <= 0.8).all())
     assert bool((new[..., 1] >= -0.6).all() and (new[..., 1] <= 0.6).all())
     # a speed increase near the bound is clipped to it
-    _, up = apply_operators(POSITIONING, torch.tensor([5]), context(1, v=[0.0, 0.9, 0.9, 0.0]))
+    _, up = apply_operators(POSITIONING, torch.tensor([5]), context(1, v=[0.0, 0.9, 0.9, 0.0]))  # + 0.225
     torch.testing.assert_close(up[0, 1:3, 0], torch.tensor([1.0, 1.0]))
 
 

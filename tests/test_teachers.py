@@ -58,7 +58,7 @@ def test_advisor_finds_the_segment_that_drove_too_slowly():
     ro = execution(torch.zeros(40, 2), goal=(1.0, 0.0, 0.0))  # v* = 0.8 · distance, never clipped
     ideal = ProportionalController().ideal_action(ro["pose"], ro["goal"])[0, 0]
     act = ideal.clone()
-    act[20:, 0] = ideal[20:, 0] / 1.25  # the second half drove 20 % too slowly
+    act[20:, 0] = ideal[20:, 0] - 0.2  # the second half drove 0.2 m/s too slowly (= Δv of op 5 here)
     ro["action"] = act[None, None]
     adv = advisor().advise(ro, run=0)
     assert adv["operator"].tolist() == [5] and adv["param"].tolist() == [1]  # smooth transl. speed, inc
