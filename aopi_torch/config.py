@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-__all__ = ["Variant", "VARIANTS", "TrainConfig", "DEFAULT_PRACTICE_RUNS"]
+__all__ = ["DEFAULT_PRACTICE_RUNS", "VARIANTS", "TrainConfig", "Variant"]
 
 Variant = Literal["base", "fb", "fb_h", "m_demo"]
 VARIANTS: tuple[str, ...] = ("base", "fb", "fb_h", "m_demo")
@@ -94,7 +94,7 @@ class TrainConfig:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "TrainConfig":
+    def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(d) - names)
         if unknown:
@@ -105,5 +105,5 @@ class TrainConfig:
         Path(path).write_text(json.dumps(self.to_dict(), indent=2, sort_keys=True) + "\n")
 
     @classmethod
-    def load(cls, path: str | Path) -> "TrainConfig":
+    def load(cls, path: str | Path) -> TrainConfig:
         return cls.from_dict(json.loads(Path(path).read_text()))

@@ -15,24 +15,25 @@ from __future__ import annotations
 
 import math
 import os
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 import matplotlib
 
 matplotlib.use("Agg", force=False)
 
-import matplotlib.pyplot as plt  # noqa: E402
-import torch  # noqa: E402
-from matplotlib.collections import LineCollection  # noqa: E402
-from matplotlib.figure import Figure  # noqa: E402
+import matplotlib.pyplot as plt
+import torch
+from matplotlib.collections import LineCollection
+from matplotlib.figure import Figure
 
 __all__ = [
     "POLICY_LABELS",
-    "final_errors_figure",
-    "intermediate_errors_figure",
     "dataset_growth_figure",
+    "final_errors_figure",
     "ground_paths_figure",
     "ground_paths_image",
+    "intermediate_errors_figure",
     "save_summary_figures",
 ]
 

@@ -8,8 +8,9 @@ each seed × variant as its own run. ``TensorBoardLogger(None, names)`` is the s
 from __future__ import annotations
 
 import os
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Mapping, Sequence
+from typing import TYPE_CHECKING, Any
 
 import torch
 
@@ -91,7 +92,7 @@ class TensorBoardLogger:
         for tag, v in values.items():
             self.scalars(tag, v, step, mask=mask)
 
-    def figure(self, tag: str, figures: Mapping[int, "Figure"], step: int | torch.Tensor) -> None:
+    def figure(self, tag: str, figures: Mapping[int, Figure], step: int | torch.Tensor) -> None:
         """Write ``figures[e]`` (a matplotlib figure; closed afterwards) into experiment ``e``'s run."""
         steps = self._steps(step) if self._writers else []
         for e, fig in figures.items():
@@ -137,8 +138,8 @@ class TensorBoardLogger:
             w.close()
         self._writers = []
 
-    def __enter__(self) -> "TensorBoardLogger":
+    def __enter__(self) -> TensorBoardLogger:  # noqa: PYI034
         return self
 
-    def __exit__(self, *exc: Any) -> None:
+    def __exit__(self, *exc: object) -> None:
         self.close()

@@ -5,28 +5,28 @@ final robot position to the goal position, ``e_θ`` the absolute wrapped differe
 goal heading. *Success* is ``e_xy < 1.0 m`` and ``e_θ < π/2 rad``, as in the source.
 
 Over seeds, a statistic is reported as its mean with a two-sided 95 % confidence interval from the Student t
-distribution (``mean ± t_{0.975, n-1} · s / √n``). The t quantile is computed here (numerical inversion of the
-t CDF) so the package needs no scipy.
+distribution (``mean ± t_{0.975, n-1} · s / √n``). The t quantile is computed here (the t CDF through the
+regularized incomplete beta function, inverted by bisection), so the package needs no scipy.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import torch
 
 from .envs.features import wrap_angle
 
 __all__ = [
-    "SUCCESS_POS_M",
     "SUCCESS_HEADING_RAD",
+    "SUCCESS_POS_M",
     "FinalErrors",
     "final_errors",
+    "mean_ci95",
     "success",
     "t_quantile",
-    "mean_ci95",
 ]
 
 SUCCESS_POS_M = 1.0

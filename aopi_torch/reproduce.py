@@ -20,8 +20,9 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import torch
 
@@ -30,7 +31,7 @@ from .logging import TensorBoardLogger
 from .metrics import mean_ci95
 from .trainer import RoundInfo, Trainer, TrainResult, experiment_names
 
-__all__ = ["PAPER_SUCCESS_PERCENT", "build_summary", "write_summary", "format_table", "reproduce"]
+__all__ = ["PAPER_SUCCESS_PERCENT", "build_summary", "format_table", "reproduce", "write_summary"]
 
 #: Table 2 of the source: execution percent success on the test set
 PAPER_SUCCESS_PERCENT = {"base": 32, "fb": 88, "fb_h": 92, "m_demo": 80}

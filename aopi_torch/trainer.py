@@ -32,9 +32,10 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import torch
 from tensordict import TensorDict
@@ -45,19 +46,19 @@ from .logging import TensorBoardLogger
 from .metrics import FinalErrors, final_errors
 
 __all__ = [
+    "CombinedTeacher",
     "GoalSets",
-    "make_goal_sets",
     "RoundInfo",
+    "SavedPolicy",
     "TrainResult",
     "Trainer",
-    "CombinedTeacher",
-    "make_teacher",
-    "experiment_names",
-    "save_result",
-    "load_policy",
-    "SavedPolicy",
     "evaluate_policy",
+    "experiment_names",
+    "load_policy",
+    "make_goal_sets",
+    "make_teacher",
     "mix_seeds",
+    "save_result",
 ]
 
 _SOURCE_NAMES = {int(s): s.name.lower() for s in Source}
@@ -443,9 +444,8 @@ class Trainer:
     def run(self) -> TrainResult:
         """Demonstration phase, then practice rounds with evaluations; returns a :class:`TrainResult`."""
         t_start = time.perf_counter()
-        cfg, E, S = self.config, self.E, self.S
+        cfg, E = self.config, self.E
         B = cfg.goals_per_round
-        log = self.logger
         variant = self.variant
         is_fb = torch.tensor([v == "fb" for v in variant])
         is_fbh = torch.tensor([v == "fb_h" for v in variant])
@@ -513,7 +513,9 @@ class Trainer:
                 # execute (lines 4-9), then advise (line 10) on the executions that get feedback
                 ro = self._rollout(practice_env, goals_s[self.seed_index])
                 sub = fb_mode.nonzero().flatten()
-                advice = self.teacher.advise(ro[sub], run=r)
+                # show the teacher only these executions, trimmed to their own longest valid length
+                t_sub = int(ro["valid"][sub].sum(-1).max())
+                advice = self.teacher.advise(ro[sub][..., : max(t_sub, 1)], run=r)
                 if advice.batch_size[0] > 0:
                     advice = advice.clone()
                     advice["exp"] = sub[advice["exp"]]

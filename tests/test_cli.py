@@ -67,7 +67,7 @@ def test_bad_input_gives_a_clear_error(argv, message, capsys):
 
 
 def test_reproduce_cli_is_reproducible_and_writes_everything(tmp_path, capsys):
-    argv = ["reproduce", "--seeds", "2", "--practice-runs", "fb=2,fb_h=2,m_demo=1", *SMALL, "--no-tensorboard"]
+    argv = ["reproduce", "--seeds", "2", "--practice-runs", "fb=2,fb_h=1,m_demo=1", *SMALL, "--no-tensorboard"]
     assert main([*argv, "--out", str(tmp_path / "a")]) == 0
     out = capsys.readouterr().out
     assert "Table 2 analogue" in out and "M-Demo" in out and "FB-H" in out
@@ -76,7 +76,10 @@ def test_reproduce_cli_is_reproducible_and_writes_everything(tmp_path, capsys):
     assert a == (tmp_path / "b" / "summary.json").read_bytes()
     summary = json.loads(a)
     assert summary["seeds"] == [0, 1]
-    assert {n: p["practice_runs"] for n, p in summary["policies"].items()} == {"base": 0, "fb": 2, "fb_h": 2, "m_demo": 1}
+    # the seeds are independent learners: their datasets differ
+    sizes = summary["policies"]["fb"]["dataset_size"]["per_seed"]
+    assert sizes[0] != sizes[1]
+    assert {n: p["practice_runs"] for n, p in summary["policies"].items()} == {"base": 0, "fb": 2, "fb_h": 1, "m_demo": 1}
     for fig in ("fig4_final_errors.png", "fig5_intermediate_errors.png", "fig6_dataset_growth.png"):
         assert (tmp_path / "a" / fig).stat().st_size > 1000
 

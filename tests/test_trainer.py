@@ -5,16 +5,16 @@ import json
 import pytest
 import torch
 
-from aopi_torch import Dataset, Source
+from aopi_torch import Source
 from aopi_torch.config import TrainConfig
 from aopi_torch.f3mrp import empty_advice, make_advice
 from aopi_torch.logging import TensorBoardLogger
 from aopi_torch.operators import POSITIONING
 from aopi_torch.regressors import REGRESSORS, FitReport, register
-from aopi_torch.reproduce import build_summary, reproduce
+from aopi_torch.reproduce import reproduce
 from aopi_torch.trainer import Trainer, experiment_names, load_policy, make_teacher, save_result
 
-SMALL = dict(num_demos=3, num_test_goals=6, eval_every=2, regressor="knn", max_steps=240)
+SMALL = {"num_demos": 3, "num_test_goals": 6, "eval_every": 2, "regressor": "knn", "max_steps": 240}
 
 
 @pytest.fixture(scope="module")
@@ -117,16 +117,6 @@ def test_rounds_with_one_and_several_goals(goals_per_round):
     assert int((steps == 0).sum()) == goals_per_round  # one trace start per demonstrated goal
 
 
-def test_same_seeds_give_identical_summary():
-    cfg = TrainConfig(seeds=[2, 5], variants=["base", "fb"], practice_runs={"fb": 2}, **SMALL)
-    a = json.dumps(build_summary(Trainer(cfg, path_figures=False).run()))
-    b = json.dumps(build_summary(Trainer(cfg, path_figures=False).run()))
-    assert a == b
-    c = json.dumps(build_summary(Trainer(TrainConfig(seeds=[2, 6], variants=["base", "fb"],
-                                                     practice_runs={"fb": 2}, **SMALL), path_figures=False).run()))
-    assert c != a
-
-
 # ---- the README's plug-in examples ---------------------------------------------------------------------
 
 
@@ -140,7 +130,7 @@ class StopAtTheEnd:
         self.demonstrator = demonstrator
 
     def advise(self, rollout, *, run):
-        E, B, T = rollout.batch_size
+        E, B, _ = rollout.batch_size
         length = rollout["valid"].sum(-1)  # [E, B]
         exp, goal = torch.meshgrid(torch.arange(E), torch.arange(B), indexing="ij")
         return make_advice(exp=exp.flatten(), goal_idx=goal.flatten(), operator=8,

@@ -5,10 +5,17 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
-__all__ = ["add_parser", "parse_seeds", "parse_practice_runs", "add_experiment_args", "config_from_args",
-           "progress_callback"]
+__all__ = [
+    "add_experiment_args",
+    "add_parser",
+    "config_from_args",
+    "parse_practice_runs",
+    "parse_seeds",
+    "progress_callback",
+]
 
 
 def parse_seeds(text: str) -> list[int]:
