@@ -186,17 +186,15 @@ def segment_mask(
 
 
 def final_pose_of(rollout: TensorDict) -> torch.Tensor:
-    """True pose after the last valid step, ``[E, B, 3]`` (``("next", "pose")`` at that step)."""
-    try:
+    """True pose after the last valid step, ``[E, B, 3]`` (``envs.rollout.final_pose``); a rollout
+    without ``("next", "pose")`` falls back to the pose at its last valid step."""
+    if ("next", "pose") in rollout.keys(include_nested=True):
         from .envs.rollout import final_pose
 
         return final_pose(rollout)
-    except ImportError:
-        valid = rollout["valid"].to(torch.bool)
-        T = valid.shape[-1]
-        idx = torch.where(valid, torch.arange(T), -1).amax(-1).clamp_min(0)  # [E, B]
-        nxt = rollout.get(("next", "pose"), rollout["pose"])
-        return nxt.gather(-2, idx[..., None, None].expand(*idx.shape, 1, 3)).squeeze(-2)
+    valid = rollout["valid"].to(torch.bool)
+    last = (valid.sum(-1) - 1).clamp_min(0)  # [E, B]
+    return rollout["pose"].gather(-2, last[..., None, None].expand(*last.shape, 1, 3)).squeeze(-2)
 
 
 def operator_context(
