@@ -235,9 +235,10 @@ def test_refit_warm_starts_from_the_last_fit() -> None:
     assert again.iterations <= 1 < first.iterations
     torch.testing.assert_close(reg.inv_bandwidth, s_first, atol=1e-4, rtol=1e-4)
     # with no iterations allowed, a re-fit on new data keeps exactly the previous Σ⁻¹
+    s_before = reg.inv_bandwidth.clone()
     reg.max_iter = 0
     reg.fit(*_data(150, seed=13))
-    torch.testing.assert_close(reg.inv_bandwidth, s_first, atol=0, rtol=0)
+    assert torch.equal(reg.inv_bandwidth, s_before)
     cold = KernelRegressor(max_iter=0)
     cold.fit(*_data(150, seed=13))
     assert not torch.allclose(cold.inv_bandwidth, s_first)

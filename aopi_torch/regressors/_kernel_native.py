@@ -10,6 +10,9 @@ Both kernels are fused, blocked, online-softmax passes over the centres: logits 
 (never the ``|q|^2 + |x|^2 - 2 q.x`` expansion, which loses the logits that matter once Σ⁻¹ is large in
 float32), weights below ``exp(-80)`` relative to the running maximum flushed to zero (so subnormals never
 slow the arithmetic and no global floating-point state is touched), threads over (experiment, query block).
+Blocks of centres whose bounding box cannot reach that threshold are skipped; callers sort the centres
+along the input whose kernel is narrowest (:func:`sorted_layout`) so that most blocks are skipped once Σ⁻¹
+is large.
 """
 
 from __future__ import annotations
@@ -23,10 +26,11 @@ import shutil
 import subprocess
 import tempfile
 from pathlib import Path
+from typing import NamedTuple
 
 import torch
 
-__all__ = ["SOURCE", "library", "nw_loo", "nw_predict"]
+__all__ = ["SOURCE", "Layout", "library", "nw_loo", "nw_predict", "sorted_layout"]
 
 _log = logging.getLogger(__name__)
 
@@ -40,6 +44,12 @@ SOURCE = r"""// Fused, blocked, online-softmax Nadaraya-Watson kernels for Kerne
 // outputs) or P = 2 (output o uses s[e, o]). Logits are l_j = -Σ_d s_d (q_d - x_jd)² (exact
 // differences, no |q|²+|x|²-2q·x expansion). Weights below exp(-80) relative to the running
 // maximum are flushed to zero, so no subnormal ever enters the arithmetic.
+//
+// Pruning: each block of NB centres has a bounding box; a block whose largest possible logit (at
+// the box's nearest point) is below the running maximum + CUT holds only weights that would be
+// flushed to zero, so it is skipped. Each query first visits the block with the best bound, so the
+// running maximum is high early. Callers sort centres along the input whose kernel is narrowest, which
+// makes the boxes thin where it matters; the result does not depend on the order (up to rounding).
 #include <algorithm>
 #include <atomic>
 #include <cmath>
@@ -50,7 +60,7 @@ SOURCE = r"""// Fused, blocked, online-softmax Nadaraya-Watson kernels for Kerne
 
 namespace {
 
-constexpr int64_t NB = 512;      // centres per block (≈10 KB of centre data: stays in L1)
+constexpr int64_t NB = 256;      // centres per block (5 KB of centre data: stays in L1; finer pruning)
 constexpr int64_t QB = 16;       // query rows per task (they share each centre block)
 constexpr float NEG = -1e30f;    // finite "-inf": the kernel is compiled with -ffast-math
 constexpr float CUT = -80.0f;    // exp(-80) ≈ 1.8e-35: below it a weight is exactly 0
@@ -106,6 +116,36 @@ static inline float block_logits(const float* __restrict__ x0, const float* __re
   return bm;
 }
 
+// per-block bounding boxes: out[(e * nbmax + k) * 6 + 2d + {0, 1}] = min, max of input d
+static std::vector<float> block_boxes(int64_t E, int64_t N, const float* xt, const int64_t* len,
+                                      int64_t nbmax) {
+  std::vector<float> out(static_cast<size_t>(E * nbmax * 6), 0.0f);
+  for (int64_t e = 0; e < E; ++e) {
+    const int64_t n = len[e];
+    for (int64_t k = 0; k * NB < n; ++k) {
+      const int64_t j0 = k * NB, j1 = std::min(n, j0 + NB);
+      float* box = out.data() + (e * nbmax + k) * 6;
+      for (int d = 0; d < 3; ++d) {
+        const float* xd = xt + (e * 3 + d) * N;
+        float lo = xd[j0], hi = xd[j0];
+        for (int64_t j = j0 + 1; j < j1; ++j) lo = std::min(lo, xd[j]), hi = std::max(hi, xd[j]);
+        box[2 * d] = lo, box[2 * d + 1] = hi;
+      }
+    }
+  }
+  return out;
+}
+
+// the largest logit any centre in the box can give query q
+static inline float box_bound(const float* box, const float* q, const float* sp) {
+  float l = 0.0f;
+  for (int d = 0; d < 3; ++d) {
+    float g = std::max(0.0f, std::max(box[2 * d] - q[d], q[d] - box[2 * d + 1]));
+    l -= sp[d] * g * g;
+  }
+  return l;
+}
+
 }  // namespace
 
 extern "C" {
@@ -115,54 +155,73 @@ extern "C" {
 int aopi_nw_predict(int64_t E, int64_t B, int64_t N, int64_t P, const float* q, const float* xt,
                     const float* yt, const int64_t* len, const float* s, float* out, int nthreads) {
   const int64_t qblocks = (B + QB - 1) / QB;
+  const int64_t nbmax = (N + NB - 1) / NB;
+  const std::vector<float> boxes = block_boxes(E, N, xt, len, nbmax);
   run_tasks(E * qblocks, nthreads, [&](int64_t task) {
     const int64_t e = task / qblocks, b0 = (task % qblocks) * QB, nq = std::min(QB, B - b0);
-    const int64_t n = len[e];
+    const int64_t n = len[e], nblk = (n + NB - 1) / NB;
     const float* x0 = xt + e * 3 * N;
     const float* x1 = x0 + N;
     const float* x2 = x1 + N;
     const float* y0 = yt + e * 2 * N;
     const float* y1 = y0 + N;
     const float* se = s + e * P * 3;
-    // running state per (query, p): max, Σw, Σw·y_a, Σw·y_b
+    const float* bx = boxes.data() + e * nbmax * 6;
+    // running state per (query, p): max, Σw, Σw·y_a, Σw·y_b; first block visited
     float m[QB][2], z[QB][2], a[QB][2], c[QB][2];
-    for (int64_t i = 0; i < nq; ++i)
-      for (int p = 0; p < 2; ++p) m[i][p] = NEG, z[i][p] = a[i][p] = c[i][p] = 0.0f;
+    int64_t first[QB][2];
     alignas(64) float buf[NB];
-    for (int64_t j0 = 0; j0 < n; j0 += NB) {
-      const int64_t nb = std::min(NB, n - j0);
+    auto visit = [&](int64_t i, int64_t p, int64_t k) {
+      const int64_t j0 = k * NB, nb = std::min(NB, n - j0);
+      const float* qi = q + (e * B + b0 + i) * 3;
+      const float* sp = se + p * 3;
+      float bm = block_logits(x0 + j0, x1 + j0, x2 + j0, nb, qi[0], qi[1], qi[2], sp[0], sp[1], sp[2], buf);
+      if (bm > m[i][p]) {
+        float f = std::exp(std::max(m[i][p] - bm, -200.0f));
+        if (m[i][p] - bm < CUT) f = 0.0f;
+        z[i][p] *= f, a[i][p] *= f, c[i][p] *= f;
+        m[i][p] = bm;
+      }
+      const float mm = m[i][p];
+      const float* ya = y0 + j0 + (P == 2 ? p * N : 0);
+      float sz = 0.0f, sa = 0.0f, sc = 0.0f;
+      if (P == 1) {
+        const float* yb = y1 + j0;
+        for (int64_t j = 0; j < nb; ++j) {
+          float u = buf[j] - mm;
+          float w = exp_neg(std::max(u, CUT));
+          w = u < CUT ? 0.0f : w;
+          sz += w, sa += w * ya[j], sc += w * yb[j];
+        }
+      } else {
+        for (int64_t j = 0; j < nb; ++j) {
+          float u = buf[j] - mm;
+          float w = exp_neg(std::max(u, CUT));
+          w = u < CUT ? 0.0f : w;
+          sz += w, sa += w * ya[j];
+        }
+      }
+      z[i][p] += sz, a[i][p] += sa, c[i][p] += sc;
+    };
+    for (int64_t i = 0; i < nq; ++i) {
+      const float* qi = q + (e * B + b0 + i) * 3;
+      for (int64_t p = 0; p < 2; ++p) {
+        m[i][p] = NEG, z[i][p] = a[i][p] = c[i][p] = 0.0f, first[i][p] = -1;
+        if (p >= P || nblk == 0) continue;
+        float best = NEG;
+        for (int64_t k = 0; k < nblk; ++k) {
+          float ub = box_bound(bx + k * 6, qi, se + p * 3);
+          if (ub > best) best = ub, first[i][p] = k;
+        }
+        visit(i, p, first[i][p]);
+      }
+    }
+    for (int64_t k = 0; k < nblk; ++k) {
       for (int64_t i = 0; i < nq; ++i) {
         const float* qi = q + (e * B + b0 + i) * 3;
         for (int64_t p = 0; p < P; ++p) {
-          const float* sp = se + p * 3;
-          float bm = block_logits(x0 + j0, x1 + j0, x2 + j0, nb, qi[0], qi[1], qi[2], sp[0], sp[1],
-                                  sp[2], buf);
-          if (bm > m[i][p]) {
-            float f = std::exp(std::max(m[i][p] - bm, -200.0f));
-            if (m[i][p] - bm < CUT) f = 0.0f;
-            z[i][p] *= f, a[i][p] *= f, c[i][p] *= f;
-            m[i][p] = bm;
-          }
-          const float mm = m[i][p];
-          const float* ya = y0 + j0 + (P == 2 ? p * N : 0);
-          float sz = 0.0f, sa = 0.0f, sc = 0.0f;
-          if (P == 1) {
-            const float* yb = y1 + j0;
-            for (int64_t j = 0; j < nb; ++j) {
-              float u = buf[j] - mm;
-              float w = exp_neg(std::max(u, CUT));
-              w = u < CUT ? 0.0f : w;
-              sz += w, sa += w * ya[j], sc += w * yb[j];
-            }
-          } else {
-            for (int64_t j = 0; j < nb; ++j) {
-              float u = buf[j] - mm;
-              float w = exp_neg(std::max(u, CUT));
-              w = u < CUT ? 0.0f : w;
-              sz += w, sa += w * ya[j];
-            }
-          }
-          z[i][p] += sz, a[i][p] += sa, c[i][p] += sc;
+          if (k == first[i][p] || box_bound(bx + k * 6, qi, se + p * 3) - m[i][p] < CUT) continue;
+          visit(i, p, k);
         }
       }
     }
@@ -189,15 +248,18 @@ int aopi_nw_loo(int64_t E, int64_t M, int64_t N, int64_t P, const int64_t* qidx,
                 const float* yt, const int64_t* len, const float* s, const uint8_t* active, float* yhat,
                 float* jac, int nthreads) {
   const int64_t qblocks = (M + QB - 1) / QB;
+  const int64_t nbmax = (N + NB - 1) / NB;
+  const std::vector<float> boxes = block_boxes(E, N, xt, len, nbmax);
   run_tasks(E * qblocks, nthreads, [&](int64_t task) {
     const int64_t e = task / qblocks, r0 = (task % qblocks) * QB, nq = std::min(QB, M - r0);
-    const int64_t n = len[e];
+    const int64_t n = len[e], nblk = (n + NB - 1) / NB;
     const float* x0 = xt + e * 3 * N;
     const float* x1 = x0 + N;
     const float* x2 = x1 + N;
     const float* y0 = yt + e * 2 * N;
     const float* y1 = y0 + N;
     const float* se = s + e * P * 3;
+    const float* bx = boxes.data() + e * nbmax * 6;
     // state per (row, p): m, Σw, Σw y_o (2), Σw D_d (3), Σw y_o D_d (2x3)
     float m[QB][2], acc[QB][2][12];
     for (int64_t i = 0; i < nq; ++i)
@@ -206,70 +268,82 @@ int aopi_nw_loo(int64_t E, int64_t M, int64_t N, int64_t P, const int64_t* qidx,
         for (int k = 0; k < 12; ++k) acc[i][p][k] = 0.0f;
       }
     alignas(64) float buf[NB];
-    for (int64_t j0 = 0; j0 < n; j0 += NB) {
-      const int64_t nb = std::min(NB, n - j0);
+    auto visit = [&](int64_t i, int64_t p, int64_t self, int64_t k) {
+      const int64_t j0 = k * NB, nb = std::min(NB, n - j0);
       const float *bx0 = x0 + j0, *bx1 = x1 + j0, *bx2 = x2 + j0;
+      const float q0 = x0[self], q1 = x1[self], q2 = x2[self];
+      const float* sp = se + p * 3;
+      float bm;
+      if (self >= j0 && self < j0 + nb) {
+        block_logits(bx0, bx1, bx2, nb, q0, q1, q2, sp[0], sp[1], sp[2], buf);
+        buf[self - j0] = NEG;
+        bm = NEG;
+#pragma omp simd reduction(max : bm)
+        for (int64_t j = 0; j < nb; ++j) bm = bm > buf[j] ? bm : buf[j];
+      } else {
+        bm = block_logits(bx0, bx1, bx2, nb, q0, q1, q2, sp[0], sp[1], sp[2], buf);
+      }
+      if (bm <= 0.5f * NEG) return;  // only the masked self row in this block
+      float* A = acc[i][p];
+      if (bm > m[i][p]) {
+        float f = std::exp(std::max(m[i][p] - bm, -200.0f));
+        if (m[i][p] - bm < CUT) f = 0.0f;
+        for (int k2 = 0; k2 < 12; ++k2) A[k2] *= f;
+        m[i][p] = bm;
+      }
+      const float mm = m[i][p];
+      if (P == 1) {
+        const float *ya = y0 + j0, *yb = y1 + j0;
+        float sz = 0, sa = 0, sb = 0, d0s = 0, d1s = 0, d2s = 0;
+        float a0 = 0, a1 = 0, a2 = 0, b0 = 0, b1 = 0, b2 = 0;
+        for (int64_t j = 0; j < nb; ++j) {
+          float u = buf[j] - mm;
+          float w = exp_neg(std::max(u, CUT));
+          w = u < CUT ? 0.0f : w;
+          float e0 = q0 - bx0[j], e1 = q1 - bx1[j], e2 = q2 - bx2[j];
+          float D0 = e0 * e0, D1 = e1 * e1, D2 = e2 * e2;
+          float wa = w * ya[j], wb = w * yb[j];
+          sz += w, sa += wa, sb += wb;
+          d0s += w * D0, d1s += w * D1, d2s += w * D2;
+          a0 += wa * D0, a1 += wa * D1, a2 += wa * D2;
+          b0 += wb * D0, b1 += wb * D1, b2 += wb * D2;
+        }
+        A[0] += sz, A[1] += sa, A[2] += sb, A[3] += d0s, A[4] += d1s, A[5] += d2s;
+        A[6] += a0, A[7] += a1, A[8] += a2, A[9] += b0, A[10] += b1, A[11] += b2;
+      } else {
+        const float* ya = y0 + p * N + j0;
+        float sz = 0, sa = 0, d0s = 0, d1s = 0, d2s = 0, a0 = 0, a1 = 0, a2 = 0;
+        for (int64_t j = 0; j < nb; ++j) {
+          float u = buf[j] - mm;
+          float w = exp_neg(std::max(u, CUT));
+          w = u < CUT ? 0.0f : w;
+          float e0 = q0 - bx0[j], e1 = q1 - bx1[j], e2 = q2 - bx2[j];
+          float D0 = e0 * e0, D1 = e1 * e1, D2 = e2 * e2;
+          float wa = w * ya[j];
+          sz += w, sa += wa;
+          d0s += w * D0, d1s += w * D1, d2s += w * D2;
+          a0 += wa * D0, a1 += wa * D1, a2 += wa * D2;
+        }
+        A[0] += sz, A[1] += sa, A[3] += d0s, A[4] += d1s, A[5] += d2s;
+        A[6] += a0, A[7] += a1, A[8] += a2;
+      }
+    };
+    auto wanted = [&](int64_t p) { return active == nullptr || active[e * P + p] != 0; };
+    // first the row's own block (its box holds the query, so its bound is the best), then the rest
+    for (int64_t i = 0; i < nq; ++i) {
+      const int64_t self = qidx[e * M + r0 + i];
+      if (self < 0 || self >= n) continue;
+      for (int64_t p = 0; p < P; ++p)
+        if (wanted(p)) visit(i, p, self, self / NB);
+    }
+    for (int64_t k = 0; k < nblk; ++k) {
       for (int64_t i = 0; i < nq; ++i) {
         const int64_t self = qidx[e * M + r0 + i];
-        if (self < 0 || self >= n) continue;
-        const float q0 = x0[self], q1 = x1[self], q2 = x2[self];
+        if (self < 0 || self >= n || k == self / NB) continue;
+        const float qv[3] = {x0[self], x1[self], x2[self]};
         for (int64_t p = 0; p < P; ++p) {
-          if (active != nullptr && !active[e * P + p]) continue;
-          const float* sp = se + p * 3;
-          float bm;
-          if (self >= j0 && self < j0 + nb) {
-            block_logits(bx0, bx1, bx2, nb, q0, q1, q2, sp[0], sp[1], sp[2], buf);
-            buf[self - j0] = NEG;
-            bm = NEG;
-#pragma omp simd reduction(max : bm)
-            for (int64_t j = 0; j < nb; ++j) bm = bm > buf[j] ? bm : buf[j];
-          } else {
-            bm = block_logits(bx0, bx1, bx2, nb, q0, q1, q2, sp[0], sp[1], sp[2], buf);
-          }
-          if (bm <= 0.5f * NEG) continue;  // only the masked self row in this block
-          float* A = acc[i][p];
-          if (bm > m[i][p]) {
-            float f = std::exp(std::max(m[i][p] - bm, -200.0f));
-            if (m[i][p] - bm < CUT) f = 0.0f;
-            for (int k = 0; k < 12; ++k) A[k] *= f;
-            m[i][p] = bm;
-          }
-          const float mm = m[i][p];
-          if (P == 1) {
-            const float *ya = y0 + j0, *yb = y1 + j0;
-            float sz = 0, sa = 0, sb = 0, d0s = 0, d1s = 0, d2s = 0;
-            float a0 = 0, a1 = 0, a2 = 0, b0 = 0, b1 = 0, b2 = 0;
-            for (int64_t j = 0; j < nb; ++j) {
-              float u = buf[j] - mm;
-              float w = exp_neg(std::max(u, CUT));
-              w = u < CUT ? 0.0f : w;
-              float e0 = q0 - bx0[j], e1 = q1 - bx1[j], e2 = q2 - bx2[j];
-              float D0 = e0 * e0, D1 = e1 * e1, D2 = e2 * e2;
-              float wa = w * ya[j], wb = w * yb[j];
-              sz += w, sa += wa, sb += wb;
-              d0s += w * D0, d1s += w * D1, d2s += w * D2;
-              a0 += wa * D0, a1 += wa * D1, a2 += wa * D2;
-              b0 += wb * D0, b1 += wb * D1, b2 += wb * D2;
-            }
-            A[0] += sz, A[1] += sa, A[2] += sb, A[3] += d0s, A[4] += d1s, A[5] += d2s;
-            A[6] += a0, A[7] += a1, A[8] += a2, A[9] += b0, A[10] += b1, A[11] += b2;
-          } else {
-            const float* ya = y0 + p * N + j0;
-            float sz = 0, sa = 0, d0s = 0, d1s = 0, d2s = 0, a0 = 0, a1 = 0, a2 = 0;
-            for (int64_t j = 0; j < nb; ++j) {
-              float u = buf[j] - mm;
-              float w = exp_neg(std::max(u, CUT));
-              w = u < CUT ? 0.0f : w;
-              float e0 = q0 - bx0[j], e1 = q1 - bx1[j], e2 = q2 - bx2[j];
-              float D0 = e0 * e0, D1 = e1 * e1, D2 = e2 * e2;
-              float wa = w * ya[j];
-              sz += w, sa += wa;
-              d0s += w * D0, d1s += w * D1, d2s += w * D2;
-              a0 += wa * D0, a1 += wa * D1, a2 += wa * D2;
-            }
-            A[0] += sz, A[1] += sa, A[3] += d0s, A[4] += d1s, A[5] += d2s;
-            A[6] += a0, A[7] += a1, A[8] += a2;
-          }
+          if (!wanted(p) || box_bound(bx + k * 6, qv, se + p * 3) - m[i][p] < CUT) continue;
+          visit(i, p, self, k);
         }
       }
     }
@@ -363,6 +437,35 @@ def library() -> ctypes.CDLL | None:
     lib.aopi_nw_predict.restype = cint
     lib.aopi_nw_loo.restype = cint
     return lib
+
+
+class Layout(NamedTuple):
+    """Centres in the kernels' layout: sorted per experiment along input ``dim [E]``.
+
+    ``xt [E, 3, N]``, ``yt [E, 2, N]`` (structure of arrays), ``rank [E, N]``: where original row i went.
+    """
+
+    dim: torch.Tensor
+    xt: torch.Tensor
+    yt: torch.Tensor
+    rank: torch.Tensor
+
+
+def sort_dim(s: torch.Tensor, var: torch.Tensor) -> torch.Tensor:
+    """The input along which the kernel is narrowest relative to the data: ``s [E, P, 3]``, ``var [E, 3]`` -> ``[E]``."""
+    return (s * var[:, None, :]).amax(1).argmax(-1)
+
+
+def sorted_layout(x: torch.Tensor, y: torch.Tensor, lengths: torch.Tensor, dim: torch.Tensor) -> Layout:
+    """Sort each experiment's valid rows (``x [E, N, 3]``, ``y [E, N, 2]``, first ``lengths[e]``) by ``x[..., dim]``."""
+    e, n, _ = x.shape
+    key = x.gather(2, dim.view(e, 1, 1).expand(e, n, 1)).squeeze(-1)
+    key = key.masked_fill(torch.arange(n)[None, :] >= lengths[:, None], float("inf"))
+    perm = torch.argsort(key, dim=1, stable=True)
+    xs = x.gather(1, perm[..., None].expand_as(x))
+    ys = y.gather(1, perm[..., None].expand_as(y))
+    rank = torch.empty_like(perm).scatter_(1, perm, torch.arange(n).expand(e, n).contiguous())
+    return Layout(dim, _c(xs.transpose(1, 2), torch.float32), _c(ys.transpose(1, 2), torch.float32), rank)
 
 
 def _threads(requested: int, work: int) -> int:

@@ -22,7 +22,7 @@ from typing import Any, Literal
 import torch
 
 from ._inputs import fit_inputs, masked_mean_std, query_inputs
-from ._kernel_native import library, nw_loo, nw_predict
+from ._kernel_native import Layout, library, nw_loo, nw_predict, sort_dim, sorted_layout
 from ._kernel_optim import minimize_bfgs
 from .base import FitReport, register
 
@@ -131,13 +131,15 @@ def loo_terms(
     native: bool,
     threads: int = 1,
     active: torch.Tensor | None = None,
+    layout: Layout | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Leave-one-out prediction of rows ``qidx [E, M]`` (-1 = unused) and its Jacobian in ``log s``.
 
     ``x [E, N, 3]``, ``y [E, N, 2]`` with valid rows first (``lengths [E]``), ``log_s [E, P, 3]``;
     returns ``yhat [E, M, 2]`` and ``d yhat / d log s`` ``[E, M, 2, 3]`` (for ``P = 2``, output o's
     row is its derivative in ``log_s[:, o]``). ``active [E, P]`` bool: the native kernel may skip
-    the other groups (their entries are then meaningless).
+    the other groups (their entries are then meaningless). ``layout``: the centres already sorted for
+    the native kernel (:func:`~._kernel_native.sorted_layout`); computed here when not given.
 
     >>> x = torch.tensor([[[0.0, 0, 0], [1.0, 0, 0], [3.0, 0, 0]]])
     >>> y = torch.tensor([[[0.0, 0], [1.0, 0], [3.0, 0]]])
@@ -146,8 +148,12 @@ def loo_terms(
     1.0007
     """
     if native:
-        xt, yt = x.transpose(1, 2), y.transpose(1, 2)
-        return nw_loo(qidx, xt, yt, lengths, log_s.exp(), threads=threads, active=active)
+        if layout is None:
+            valid = torch.arange(x.shape[1])[None, :] < lengths[:, None]
+            var = masked_mean_std(x, valid)[1].squeeze(1) ** 2
+            layout = sorted_layout(x, y, lengths, sort_dim(log_s.exp(), var))
+        sq = torch.where(qidx >= 0, layout.rank.gather(1, qidx.clamp_min(0)), -1)
+        return nw_loo(sq, layout.xt, layout.yt, lengths, log_s.exp(), threads=threads, active=active)
     q = x.gather(1, qidx.clamp_min(0)[..., None].expand(-1, -1, x.shape[-1]))
     yhat, jac = _torch_terms(q, qidx, x, y, lengths, log_s, need_jac=True)
     assert jac is not None
@@ -209,7 +215,7 @@ class KernelRegressor:
         max_iter: int = 100,
         tol: float = 1e-5,
         max_loo_queries: int | None = 4096,
-        inv_bandwidth_bounds: tuple[float, float] = (1e-5, 1e6),
+        inv_bandwidth_bounds: tuple[float, float] = (1e-7, 1e6),
         backend: Literal["auto", "native", "torch"] = "auto",
         num_threads: int | None = None,
         seed: int = 0,
@@ -235,7 +241,7 @@ class KernelRegressor:
         self._y: torch.Tensor | None = None  # [E, N, 2]
         self._len: torch.Tensor | None = None  # [E]
         self._batched = False
-        self._centres: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
+        self._centres: tuple[torch.Tensor, torch.Tensor, Layout | None] | None = None
         self._fit_threads: int | None = None  # the caller's torch thread count, kept for the kernel
 
     # ------------------------------------------------------------------ helpers
@@ -278,9 +284,12 @@ class KernelRegressor:
         qidx: torch.Tensor,
         native: bool,
         active: torch.Tensor | None = None,
+        layout: Layout | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """LOO loss ``[E, P]`` and gradient ``[E, P, 3]`` (y already centred; ``active [E, P]`` optional)."""
-        yhat, jac = loo_terms(x, y, n, log_s, qidx, native=native, threads=self._threads(), active=active)
+        yhat, jac = loo_terms(
+            x, y, n, log_s, qidx, native=native, threads=self._threads(), active=active, layout=layout
+        )
         yhat, jac = yhat.to(x.dtype), jac.to(x.dtype)
         target = y.gather(1, qidx.clamp_min(0)[..., None].expand(-1, -1, 2))
         row_ok = (qidx >= 0) & (n[:, None] >= 2)
@@ -345,17 +354,27 @@ class KernelRegressor:
         qidx = self._query_rows(n, nmax, self.max_loo_queries)
         sampled = self.max_loo_queries is not None and nmax > self.max_loo_queries
 
+        layouts: dict[tuple[int, ...], Layout] = {}  # sorted centres, by sort input per experiment
+
         def objective(theta: torch.Tensor, active: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
             log_s = theta.view(e, p, 3)
             groups = active.view(e, p)
             want = groups.any(1)
+            layout = None
+            if native:
+                dims = sort_dim(log_s.exp(), var)
+                key = tuple(dims.tolist())
+                if key not in layouts:
+                    layouts[key] = sorted_layout(x, yc, n, dims)
+                layout = layouts[key]
             if bool(want.all()):
-                f, g = self._loo(x, yc, n, log_s, qidx, native, groups)
+                f, g = self._loo(x, yc, n, log_s, qidx, native, groups, layout)
             else:
                 sel = want.nonzero().squeeze(1)
                 f = torch.zeros(e, p, dtype=dt)
                 g = torch.zeros(e, p, 3, dtype=dt)
-                fs, gs = self._loo(x[sel], yc[sel], n[sel], log_s[sel], qidx[sel], native, groups[sel])
+                lay = None if layout is None else Layout(*(t[sel] for t in layout))
+                fs, gs = self._loo(x[sel], yc[sel], n[sel], log_s[sel], qidx[sel], native, groups[sel], lay)
                 f[sel], g[sel] = fs, gs
             return f.reshape(e * p), g.reshape(e * p, 3)
 
@@ -417,16 +436,19 @@ class KernelRegressor:
         assert self._x is not None and self._y is not None and self._len is not None and self._log_s is not None
         e = self._x.shape[0]
         q = query_inputs(obs, batched=self._batched, num_experiments=e, obs_dim=3, dtype=self._x.dtype)
+        native = self._use_native(self._x.dtype)
         if self._centres is None:
             valid = torch.arange(self._x.shape[1])[None, :] < self._len[:, None]
             ymean, _ = masked_mean_std(self._y, valid)
             yc = torch.where(valid[..., None], self._y - ymean, torch.zeros((), dtype=self._y.dtype))
-            self._centres = (yc, ymean, valid)
-        yc, ymean, _ = self._centres
-        if self._use_native(self._x.dtype):
-            out = nw_predict(
-                q, self._x.transpose(1, 2), yc.transpose(1, 2), self._len, self._log_s.exp(), threads=self._threads()
-            )
+            layout = None
+            if native:
+                var = masked_mean_std(self._x, valid)[1].squeeze(1) ** 2
+                layout = sorted_layout(self._x, yc, self._len, sort_dim(self._log_s.exp(), var))
+            self._centres = (yc, ymean, layout)
+        yc, ymean, layout = self._centres
+        if native and layout is not None:
+            out = nw_predict(q, layout.xt, layout.yt, self._len, self._log_s.exp(), threads=self._threads())
         else:
             out, _ = _torch_terms(q, None, self._x, yc, self._len, self._log_s, need_jac=False)
         out = out.to(self._x.dtype) + ymean
