@@ -217,9 +217,9 @@ def _finish(ctx: OperatorContext, v: torch.Tensor, w: torch.Tensor) -> tuple[tor
 def make_positioning_operators(
     *,
     turn_radius_m: float = 2.0,
-    turn_fraction: float = 0.25,
+    turn_fraction: float = 0.3,
     rot_factor: float = 0.5,
-    rot_floor: float = 0.2,
+    rot_floor: float = 0.3,
     speed_factor: float = 0.25,
     speed_floor: float = 0.2,
     accel_ramp: float = 2.0,

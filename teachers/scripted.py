@@ -9,13 +9,20 @@ controller's over the segment,
 
     gain = Σ_{t ∈ Φ} ‖(a_t − a*_t) / s‖² − ‖(op(a)_t − a*_t) / s‖²,
 
-with ``s`` the half-range of the action bounds (so v and ω weigh alike). "Reset goal" (operator 0)
+with ``s`` the half-range of the action bounds (so v and ω weigh alike), minus
+``residual_weight · Σ_Φ ‖(op(a)_t − a*_t) / s‖²`` when set (to prefer corrections that are good, not only
+better). Within ``settle_radius_m`` of the goal position the good controller's action is taken as
+(0, 0) — the pose law's turning there is an artefact of its polar coordinates, and a human at the
+display would say "stop", not "spin". "Reset goal" (operator 0)
 is scored the same way against the good controller for the pose actually reached,
 ``a°_t = ideal_action(pose_t, final_pose)``: ``gain_0 = reset_goal_weight · Σ_Φ ‖(a_t − a*_t)/s‖² −
 ‖(a_t − a°_t)/s‖²`` — the execution was poor for its goal but a good one for where it ended — and only
 for executions that ended outside the success region of their goal. The best candidate is given when
 its gain is at least ``min_gain`` (absolute) and at least ``min_relative_gain`` of the execution's
-total squared error; otherwise the execution gets no advice. It never hands the learner actions.
+total squared error; otherwise the execution gets no advice. With ``max_advice > 1`` the next best
+candidates whose segments do not overlap the chosen ones follow (gains of disjoint segments add up).
+With ``advise_successes=False`` executions that ended within the success region get none. It never
+hands the learner actions.
 
 A human is emulated by ``error_rate``: with that probability an execution's advice names a wrong
 operator / parameter (uniform over the other choices) and has its segment edges jittered by up to
@@ -69,7 +76,8 @@ class ScriptedTeacher:
 
     demonstrator: has ``ideal_action(pose [...,3], goal [...,3]) -> [...,2]`` and ``demonstrate(goals)``;
     operators: the operator set (Table 1 by default); bounds: action bounds (default: the env's);
-    log: an ``AdviceLog`` every advice is written to.
+    log: an ``AdviceLog`` every advice is written to. The scoring knobs are described in the module
+    docstring; the defaults are the ones ``scripts/advisor_study.py`` reports.
 
     >>> class Go:  # a toy good controller: drive at 0.5 m/s, no turning
     ...     def ideal_action(self, pose, goal):
@@ -77,7 +85,8 @@ class ScriptedTeacher:
     >>> T = 30
     >>> ro = TensorDict({"observation": torch.zeros(1, 1, T, 3),
     ...     "action": torch.tensor([0.5, 0.4]).expand(1, 1, T, 2),  # it turned where it should not
-    ...     "pose": torch.zeros(1, 1, T, 3), "odom": torch.zeros(1, 1, T, 3), "goal": torch.zeros(1, 1, T, 3),
+    ...     "pose": torch.zeros(1, 1, T, 3), "odom": torch.zeros(1, 1, T, 3),
+    ...     "goal": torch.tensor([5.0, 0.0, 0.0]).expand(1, 1, T, 3),
     ...     "valid": torch.ones(1, 1, T, dtype=torch.bool)}, batch_size=[1, 1, T])
     >>> adv = ScriptedTeacher(demonstrator=Go(), seed=0).advise(ro, run=0)
     >>> adv["operator"].tolist(), adv["start"].tolist(), adv["stop"].tolist()  # no turning, whole path
@@ -100,8 +109,7 @@ class ScriptedTeacher:
         success_xy_m: float = 1.0,
         success_theta_rad: float = math.pi / 2,
         advise_successes: bool = True,
-        settle_radius_m: float | None = None,
-        worsen_penalty: float = 0.0,
+        settle_radius_m: float | None = 0.25,
         max_advice: int = 1,
         residual_weight: float = 0.0,
         log: AdviceLog | None = None,
@@ -121,7 +129,6 @@ class ScriptedTeacher:
         self.success_theta_rad = float(success_theta_rad)
         self.advise_successes = bool(advise_successes)
         self.settle_radius_m = settle_radius_m
-        self.worsen_penalty = float(worsen_penalty)
         self.max_advice = int(max_advice)
         self.residual_weight = float(residual_weight)
         self.log = log
@@ -218,9 +225,7 @@ class ScriptedTeacher:
                 ctx = OperatorContext(**{**base_ctx.__dict__, "param": torch.full((K,), p, dtype=torch.int64)})
                 _, new_act = op(ctx)
                 new_err = (sq_err(new_act.reshape(E, B, S, T, 2), ideal[:, :, None]) * seg).sum(-1)
-                point_gain = (base_err[:, :, None] - sq_err(new_act.reshape(E, B, S, T, 2), ideal[:, :, None]))
                 g = base_seg_err - (1.0 + self.residual_weight) * new_err
-                g = g + self.worsen_penalty * (point_gain.clamp(max=0) * seg).sum(-1)
                 gains[..., c] = torch.where(seg_ok, g, -math.inf)
             elif op.name == "reset_goal":
                 fp_t = fp[:, :, None].expand(E, B, T, 3)

@@ -117,13 +117,13 @@ def test_only_segment_points_join_the_dataset_with_provenance():
     assert view["operator"][0, :7].tolist() == [8, 8, 8, 3, 3, 3, 3]
     assert view["step"][1, :3].tolist() == [9, 10, 11] and view["operator"][1, :3].tolist() == [5] * 3
     assert bool((view["source"][0, :7] == Source.CORRECTION).all()) and bool((view["run"][1, :3] == 7).all())
-    # values: stop-all-motion zeros; smooth-rotational-dec keeps v, turns less by max(0.5·|ω|̄, 0.2·ω_max)
+    # values: stop-all-motion zeros; smooth-rotational-dec keeps v, turns less by max(0.5·|ω|̄, 0.3·ω_max)
     # against the segment's direction (bounds from SegwayParams: ω_max = 1.5); obs unchanged
     a01 = ro["action"][0, 1]
     torch.testing.assert_close(view["action"][0, :3], torch.zeros(3, 2))
     torch.testing.assert_close(view["action"][0, 3:7, 0], a01[3:7, 0])
     w = a01[3:7, 1]
-    amount = torch.maximum(0.5 * w.abs().mean(), torch.tensor(0.2 * 1.5))
+    amount = torch.maximum(0.5 * w.abs().mean(), torch.tensor(0.3 * 1.5))
     torch.testing.assert_close(view["action"][0, 3:7, 1], (w - torch.sign(w.mean()) * amount).clamp(-1.5, 1.5))
     torch.testing.assert_close(view["observation"][0, 3:7], ro["observation"][0, 1, 3:7])
     v = ro["action"][1, 0, 9:12, 0]  # smooth translational inc: + max(0.25·|v|̄, 0.2·v_max)

@@ -43,13 +43,13 @@ def context(param: int, *, v=V, w=W, mask=MASK, bounds=WIDE, k: int = 1) -> Oper
 
 
 # (operator, param) → expected (v, ω) at the two segment points, by the docstring formulas (bounds ±1):
-# |v|̄ = 0.4, |ω|̄ = 0.2, ω̄ = 0.1 > 0; Δv = max(0.25·0.4, 0.2·1) = 0.2; op 3 amount max(0.5·0.2, 0.2) = 0.2
+# |v|̄ = 0.4, |ω|̄ = 0.2, ω̄ = 0.1 > 0; Δv = max(0.25·0.4, 0.2·1) = 0.2; op 3 amount max(0.5·0.2, 0.3) = 0.3
 EXPECTED = {
     (1, 0): [(0.6, 0.0), (0.2, 0.0)],
-    (2, 0): [(0.6, 0.05), (0.2, -0.35)],  # cw: ω − max(|v|̄/2 m, 0.25·ω_max) = ω − 0.25
-    (2, 1): [(0.6, 0.55), (0.2, 0.15)],
-    (3, 0): [(0.6, 0.1), (0.2, -0.3)],  # ω − sgn(ω̄)·0.2
-    (3, 1): [(0.6, 0.5), (0.2, 0.1)],
+    (2, 0): [(0.6, 0.0), (0.2, -0.4)],  # cw: ω − max(|v|̄/2 m, 0.3·ω_max) = ω − 0.3
+    (2, 1): [(0.6, 0.6), (0.2, 0.2)],
+    (3, 0): [(0.6, 0.0), (0.2, -0.4)],  # ω − sgn(ω̄)·0.3
+    (3, 1): [(0.6, 0.6), (0.2, 0.2)],
     (4, 0): [(0.0, 0.3), (0.0, -0.1)],
     (5, 0): [(0.4, 0.3), (0.0, -0.1)],  # v − Δv
     (5, 1): [(0.8, 0.3), (0.4, -0.1)],  # v + Δv
@@ -87,15 +87,15 @@ def test_action_operator_closed_form(op: int, param: int):
 
 
 def test_amounts_follow_the_executed_values():
-    # fast segment: start turning adds |v|̄ / 2 m = 1.5 / 2 (> 0.25 · ω_max)
+    # fast segment: start turning adds |v|̄ / 2 m = 1.5 / 2 (> 0.3 · ω_max)
     ctx = context(1, v=[0.0, 1.5, 1.5, 0.0], w=[0.0, 0.0, 0.0, 0.0], bounds=[[-3.0, 3.0], [-2.0, 2.0]])
     _, act = apply_operators(POSITIONING, torch.tensor([2]), ctx)
     torch.testing.assert_close(act[0, 1:3, 1], torch.tensor([0.75, 0.75]))
     # op 5 dec takes 0.25·|v|̄ = 0.225 (> 0.2·v_max) off
     _, act = apply_operators(POSITIONING, torch.tensor([5]), context(0, v=[0.0, 0.9, 0.9, 0.0]))
     torch.testing.assert_close(act[0, 1:3, 0], torch.tensor([0.675, 0.675]))
-    # a clockwise segment: "inc" turns it harder clockwise, by 0.5·|ω|̄ = 0.5
-    ctx = context(1, w=[0.0, -1.0, -1.0, 0.0], bounds=[[-1.0, 1.0], [-2.0, 2.0]])
+    # a clockwise segment: "inc" turns it harder clockwise, by 0.5·|ω|̄ = 0.5 (> 0.3 · ω_max = 0.48)
+    ctx = context(1, w=[0.0, -1.0, -1.0, 0.0], bounds=[[-1.0, 1.0], [-1.6, 1.6]])
     _, act = apply_operators(POSITIONING, torch.tensor([3]), ctx)
     torch.testing.assert_close(act[0, 1:3, 1], torch.tensor([-1.5, -1.5]))
 
