@@ -16,17 +16,17 @@ import argparse
 import time
 
 import torch
-
-from aopi_torch import Dataset, Source
 from aopi_torch.envs.goals import sample_goals
 from aopi_torch.envs.rollout import final_pose, rollout
 from aopi_torch.envs.segway import SegwayParams
+from aopi_torch.teachers import ScriptedTeacher
+from aopi_torch.teachers.demonstrator import Demonstrator
+
+from aopi_torch import Dataset, Source
 from aopi_torch.f3mrp import corrections, segment_mask
 from aopi_torch.metrics import final_errors
 from aopi_torch.operators import POSITIONING
 from aopi_torch.regressors import KernelRegressor
-from aopi_torch.teachers import ScriptedTeacher
-from aopi_torch.teachers.demonstrator import Demonstrator
 
 
 def add_trace(ds: Dataset, ro, *, source: int, run: int) -> None:
@@ -45,22 +45,12 @@ def evaluate(ro, goals: torch.Tensor) -> dict[str, float]:
     }
 
 
-def main(argv: list[str] | None = None) -> dict[str, object]:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--seed", type=int, default=0, help="demonstration goals and demonstrator noise")
-    ap.add_argument("--goal-seed", type=int, default=1, help="the executions' goals")
-    ap.add_argument("--env-seed", type=int, default=2, help="env noise of the executions (same before/after)")
-    ap.add_argument("--advisor-seed", type=int, default=3, help="the advisor's human-error draws")
-    ap.add_argument("--demos", type=int, default=9, help="number of demonstrations (source: 9)")
-    ap.add_argument("--executions", type=int, default=100)
-    ap.add_argument("--error-rate", type=float, default=0.0, help="advisor's human error rate")
-    ap.add_argument("--max-steps", type=int, default=450)
-    args = ap.parse_args(argv)
+def study(args: argparse.Namespace, offset: int = 0) -> dict[str, object]:
+    """One study; ``offset`` shifts every seed (repeats draw new demonstrations, goals and noise)."""
     t0 = time.perf_counter()
-
     params = SegwayParams()
-    demonstrator = Demonstrator(seed=args.seed, robot=params)
-    demo_goals = sample_goals((1, args.demos), generator=torch.Generator().manual_seed(args.seed))
+    demonstrator = Demonstrator(seed=args.seed + offset, robot=params)
+    demo_goals = sample_goals((1, args.demos), generator=torch.Generator().manual_seed(args.seed + offset))
     demos = demonstrator.demonstrate(demo_goals)
     ds = Dataset(1, capacity=2048)
     add_trace(ds, demos, source=Source.DEMO, run=0)
@@ -68,14 +58,17 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
     reg.fit(ds)
     n_demo = int(ds.length[0])
 
-    goals = sample_goals((1, args.executions), generator=torch.Generator().manual_seed(args.goal_seed))
-    before_ro = rollout(params, reg.predict, goals, seed=args.env_seed, max_steps=args.max_steps)
+    goals = sample_goals((1, args.executions),
+                         generator=torch.Generator().manual_seed(args.goal_seed + offset))
+    env_seed = args.env_seed + offset
+    before_ro = rollout(params, reg.predict, goals, seed=env_seed, max_steps=args.max_steps)
     before = evaluate(before_ro, goals)
 
-    teacher = ScriptedTeacher(demonstrator=demonstrator, error_rate=args.error_rate, seed=args.advisor_seed,
-                              bounds=params)
+    teacher = ScriptedTeacher(demonstrator=demonstrator, error_rate=args.error_rate,
+                              seed=args.advisor_seed + offset, bounds=params, max_advice=args.max_advice)
     advice = teacher.advise(before_ro, run=1)
     K = advice.batch_size[0]
+    advised = len({(int(e), int(b)) for e, b in zip(advice["exp"], advice["goal_idx"])})
     seg_len = segment_mask(before_ro, advice).sum(-1).float()
     exec_len = before_ro["valid"][advice["exp"], advice["goal_idx"]].sum(-1).float()
     hist = torch.bincount(advice["operator"] * 2 + advice["param"], minlength=2 * len(POSITIONING))
@@ -83,13 +76,13 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
     ds.append(**corrections(before_ro, advice, run=1, bounds=params))
     n_after = int(ds.length[0])
     reg.fit(ds)
-    after_ro = rollout(params, reg.predict, goals, seed=args.env_seed, max_steps=args.max_steps)
+    after_ro = rollout(params, reg.predict, goals, seed=env_seed, max_steps=args.max_steps)
     after = evaluate(after_ro, goals)
 
-    print(f"demonstrations: {args.demos} ({n_demo} points); executions: {args.executions}; "
-          f"error rate {args.error_rate}")
-    print(f"advised: {K}/{args.executions} executions ({100.0 * K / args.executions:.0f}%); "
-          f"mean segment {seg_len.mean().item() if K else 0:.1f} points "
+    print(f"[offset {offset}] demonstrations: {args.demos} ({n_demo} points); executions: {args.executions}; "
+          f"advisor error rate {args.error_rate}")
+    print(f"advised: {advised}/{args.executions} executions ({100.0 * advised / args.executions:.0f}%), "
+          f"{K} advice; mean segment {seg_len.mean().item() if K else 0:.1f} points "
           f"({100.0 * (seg_len / exec_len).mean().item() if K else 0:.0f}% of its execution); "
           f"{n_after - n_demo} correction points added")
     print("operators:")
@@ -102,8 +95,33 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
     print(f"{'':8}{'mean e_xy [m]':>15}{'mean e_θ [rad]':>16}{'success':>9}{'steps':>8}")
     for name, r in (("before", before), ("after", after)):
         print(f"{name:<8}{r['e_xy']:15.3f}{r['e_theta']:16.3f}{100 * r['success']:8.0f}%{r['steps']:8.0f}")
-    print(f"({time.perf_counter() - t0:.1f} s)")
-    return {"before": before, "after": after, "advised": K}
+    print(f"({time.perf_counter() - t0:.1f} s)\n")
+    return {"before": before, "after": after, "advised": advised}
+
+
+def main(argv: list[str] | None = None) -> list[dict[str, object]]:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--seed", type=int, default=0, help="demonstration goals and demonstrator noise")
+    ap.add_argument("--goal-seed", type=int, default=1, help="the executions' goals")
+    ap.add_argument("--env-seed", type=int, default=2, help="env noise of the executions (same before/after)")
+    ap.add_argument("--advisor-seed", type=int, default=3, help="the advisor's human-error draws")
+    ap.add_argument("--repeats", type=int, default=1, help="independent studies, every seed shifted by 10·i")
+    ap.add_argument("--demos", type=int, default=9, help="number of demonstrations (source: 9)")
+    ap.add_argument("--executions", type=int, default=100)
+    ap.add_argument("--error-rate", type=float, default=0.0, help="advisor's human error rate")
+    ap.add_argument("--max-advice", type=int, default=1, help="advice per execution at most")
+    ap.add_argument("--max-steps", type=int, default=450)
+    args = ap.parse_args(argv)
+    results = [study(args, offset=10 * i) for i in range(args.repeats)]
+    if args.repeats > 1:
+        def mean(when: str, key: str) -> float:
+            return sum(r[when][key] for r in results) / len(results)
+
+        print(f"mean over {args.repeats} studies:")
+        for when in ("before", "after"):
+            print(f"{when:<8}{mean(when, 'e_xy'):15.3f}{mean(when, 'e_theta'):16.3f}"
+                  f"{100 * mean(when, 'success'):8.0f}%")
+    return results
 
 
 if __name__ == "__main__":
