@@ -29,6 +29,7 @@ import statistics
 import subprocess
 import sys
 import time
+import warnings
 from collections.abc import Callable
 from functools import partial
 from typing import Any
@@ -74,9 +75,11 @@ def statsmodels_fit(obs: torch.Tensor, act: torch.Tensor) -> tuple[float, torch.
     x = obs.double().numpy()
     t = time.perf_counter()
     bws = []
-    for o in range(act.shape[1]):
-        kr = KernelReg(endog=act[:, o].double().numpy(), exog=x, var_type="ccc", reg_type="lc", bw="cv_ls")
-        bws.append(torch.as_tensor(kr.bw, dtype=torch.float64).abs())
+    with warnings.catch_warnings():  # its 0/0 on far rows and a pandas FutureWarning
+        warnings.simplefilter("ignore")
+        for o in range(act.shape[1]):
+            kr = KernelReg(endog=act[:, o].double().numpy(), exog=x, var_type="ccc", reg_type="lc", bw="cv_ls")
+            bws.append(torch.as_tensor(kr.bw, dtype=torch.float64).abs())
     return time.perf_counter() - t, torch.stack(bws)  # h [2, 3]
 
 
@@ -176,30 +179,53 @@ def bench_predict(ns: list[int], b: int) -> dict[str, bool]:
         reg.fit(obs, act)
         q = data(b, seed=3)[0]
         s = reg.inv_bandwidth
-        reps = 3
+        reps = 5
+        t0 = time.perf_counter()
+        reg.predict(q)  # first call also sorts the centres and builds the block layout (cached)
+        t_first = time.perf_counter() - t0
         t_nat, b_nat, p_nat = time_it(partial(reg.predict, q), reps)
-        t_exp, b_exp, p_exp = time_it(partial(expansion_predict, q, obs, act, s), reps)
+        # the same fused kernel on unsorted centres: block boxes span everything, nothing is pruned
+        xt, yt = obs.T[None].contiguous(), (act - act.mean(0)).T[None].contiguous()
+        full = partial(native.nw_predict, q[None], xt, yt, torch.tensor([n]), s.view(1, 1, 3), threads=THREADS)
+        t_full, b_full, _ = time_it(full, reps)
+        # torch ops with 2 intra-op threads can run several times slower than with 1 on a loaded
+        # machine (descheduled OpenMP workers): give the torch baselines the better of 1 and 2 threads
+        t_exp, b_exp, p_exp, th_exp = _best_threads(partial(expansion_predict, q, obs, act, s), reps)
         state = reg.state_dict()
         torch_reg = KernelRegressor()
         torch_reg.load_state_dict({**state, "config": {**state["config"], "backend": "torch"}})
         sub = 256  # the fallback is slow: time it on a slice of the queries
-        t_tor, _, _ = time_it(partial(torch_reg.predict, q[:sub]), 1)
+        t_tor, _, _, th_tor = _best_threads(partial(torch_reg.predict, q[:sub]), 1)
         t_tor *= b / sub
         ref = _exact_predict(q, obs, act, s)
         pairs = b * n
-        print(f"predict {b} queries x {n} points (Σ⁻¹ = {fmt(s)}, {THREADS} threads):")
-        print(f"  fused native kernel  {t_nat * 1e3:8.1f} ms  {pairs / t_nat / 1e9:6.3f} G pairs/s "
-              f"(best {pairs / b_nat / 1e9:.3f})  "
+        print(f"predict {b} queries x {n} points (Σ⁻¹ = {fmt(s)}, {THREADS} threads), B·N / time:")
+        print(f"  fused kernel, pruned  {t_nat * 1e3:8.1f} ms  {pairs / t_nat / 1e9:6.2f} G pairs/s "
+              f"(best {pairs / b_nat / 1e9:.2f}; first call with layout build {t_first * 1e3:.0f} ms)  "
               f"max|err| vs float64 {(p_nat.double() - ref).abs().max():.1e}")
-        print(f"  matmul expansion     {t_exp * 1e3:8.1f} ms  {pairs / t_exp / 1e9:6.3f} G pairs/s "
-              f"(best {pairs / b_exp / 1e9:.3f})  "
+        print(f"  fused kernel, no pruning {t_full * 1e3:5.1f} ms  {pairs / t_full / 1e9:6.2f} G pairs/s "
+              f"(best {pairs / b_full / 1e9:.2f}): every pair evaluated")
+        print(f"  matmul expansion      {t_exp * 1e3:8.1f} ms  {pairs / t_exp / 1e9:6.3f} G pairs/s "
+              f"(best {pairs / b_exp / 1e9:.3f}; {th_exp} torch thread(s))  "
               f"max|err| vs float64 {(p_exp.double() - ref).abs().max():.1e}")
-        print(f"  torch fallback path  {t_tor * 1e3:8.1f} ms  {pairs / t_tor / 1e9:6.3f} G pairs/s "
-              f"(timed on {sub} queries)")
-        print(f"  => fused vs expansion {t_exp / t_nat:.1f}x faster; vs torch fallback {t_tor / t_nat:.1f}x")
+        print(f"  torch fallback path   {t_tor * 1e3:8.1f} ms  {pairs / t_tor / 1e9:6.3f} G pairs/s "
+              f"(timed on {sub} queries, {th_tor} torch thread(s))")
+        print(f"  => vs matmul expansion: pruned {t_exp / t_nat:.0f}x, no pruning {t_exp / t_full:.1f}x; "
+              f"pruned vs torch fallback {t_tor / t_nat:.0f}x")
         if n == 100_000:
-            ok[f"predict {b}x{n} >= 1 G pairs/s"] = pairs / t_nat >= 1e9
+            ok[f"predict {b}x{n} >= 1 G pairs/s (pruned)"] = pairs / t_nat >= 1e9
+            ok[f"predict {b}x{n} >= 1 G pairs/s (no pruning, every pair)"] = pairs / t_full >= 1e9
     return ok
+
+
+def _best_threads(fn: Callable[[], Any], repeats: int) -> tuple[float, float, Any, int]:
+    results = {}
+    for th in (THREADS, 1):
+        torch.set_num_threads(th)
+        results[th] = time_it(fn, repeats)
+    torch.set_num_threads(THREADS)
+    th = min(results, key=lambda k: results[k][0])
+    return (*results[th], th)
 
 
 def _exact_predict(q: torch.Tensor, x: torch.Tensor, y: torch.Tensor, s: torch.Tensor) -> torch.Tensor:

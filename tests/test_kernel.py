@@ -147,6 +147,19 @@ def test_native_kernel_matches_torch_path(per_output: bool) -> None:
     torch.testing.assert_close(out_nat.double(), out_ref, atol=2e-5, rtol=1e-4)
 
 
+def test_pruned_native_loo_matches_torch_at_large_inverse_bandwidth() -> None:
+    # large Σ⁻¹: most centre blocks are skipped by the bounding-box test, the answer must not change
+    obs, act = _data(2000, seed=18)
+    log_s = torch.tensor([[[5.5, 4.0, 3.0]]])
+    qidx = torch.arange(0, 2000, 7)[None]
+    y_nat, j_nat = loo_terms(obs[None], act[None], torch.tensor([2000]), log_s, qidx, native=True)
+    y_ref, j_ref = loo_terms(
+        obs.double()[None], act.double()[None], torch.tensor([2000]), log_s.double(), qidx, native=False
+    )
+    torch.testing.assert_close(y_nat.double(), y_ref, atol=2e-5, rtol=1e-4)
+    torch.testing.assert_close(j_nat.double(), j_ref, atol=2e-4, rtol=1e-3)
+
+
 def test_large_inverse_bandwidth_keeps_float32_precision() -> None:
     # s ~ 600 and far-from-origin data: the |q|²+|x|²-2q·x expansion would lose these logits in float32
     obs, act = _data(300, seed=5)

@@ -104,17 +104,21 @@ def _torch_terms(
     yhats, jacs = [], []
     for c0 in range(0, m, chunk):
         qc = q[:, c0 : c0 + chunk]
-        diff2 = (qc[:, :, None, :] - x[:, None, :, :]) ** 2  # [E, c, N, 3]
-        logits = -torch.einsum("ecnd,epd->epcn", diff2, s)  # [E, P, c, N]
+        # exact squared differences per input, [E, c, N] each (no [c, N, 3] intermediate, no expansion)
+        diff2 = [(qc[:, :, None, d] - x[:, None, :, d]) ** 2 for d in range(3)]
+        logits = -s[:, :, 0, None, None] * diff2[0][:, None]
+        for d in (1, 2):
+            logits = logits.addcmul_(s[:, :, d, None, None], diff2[d][:, None], value=-1.0)  # [E, P, c, N]
         keep = valid[:, None, :].expand(e, qc.shape[1], n)
         if self_idx is not None:
             keep = keep & (cols[None, None, :] != self_idx[:, c0 : c0 + chunk, None])
-        w = _softmax_flushed(logits.masked_fill(~keep[:, None], float("-inf")))
-        ey = torch.einsum("epcn,eno->epco", w, y)  # [E, P, c, 2]
+        w = _softmax_flushed(logits.masked_fill_(~keep[:, None], float("-inf")))
+        ey = w @ y[:, None]  # [E, P, c, 2]
         yhats.append(ey[:, 0] if p == 1 else torch.stack([ey[:, 0, :, 0], ey[:, 1, :, 1]], dim=-1))
         if need_jac:
-            ed = torch.einsum("epcn,ecnd->epcd", w, diff2)
-            eyd = torch.einsum("epcn,ecnd,eno->epcod", w, diff2, y)
+            wd = [w * diff2[d][:, None] for d in range(3)]  # [E, P, c, N]
+            ed = torch.stack([t.sum(-1) for t in wd], dim=-1)  # [E, P, c, 3]
+            eyd = torch.stack([t @ y[:, None] for t in wd], dim=-1)  # [E, P, c, 2, 3]
             jac = -s[:, :, None, None, :] * (eyd - ey[..., None] * ed[:, :, :, None, :])  # [E, P, c, 2, 3]
             jacs.append(jac[:, 0] if p == 1 else torch.stack([jac[:, 0, :, 0], jac[:, 1, :, 1]], dim=2))
     yhat = torch.cat(yhats, dim=1)
