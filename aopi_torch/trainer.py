@@ -292,11 +292,11 @@ class Trainer:
             (the CLI draws its progress bar with it).
         path_figures: log a ground-path figure of the test set per experiment at each evaluation.
 
-    >>> cfg = TrainConfig(seeds=[0], variants=["base", "fb"], practice_runs={"fb": 2},
-    ...                   num_test_goals=4, eval_every=2)
-    >>> result = Trainer(cfg).run()                                           # doctest: +SKIP
-    >>> result.final["success_rate"].shape, result.curve_mask.shape          # doctest: +SKIP
-    (torch.Size([2]), torch.Size([2, 3]))
+    >>> cfg = TrainConfig(seeds=[0], variants=["base", "fb"], practice_runs={"fb": 2}, num_demos=2,
+    ...                   num_test_goals=3, eval_every=1, regressor="knn", max_steps=90)
+    >>> result = Trainer(cfg, path_figures=False).run()
+    >>> result.final["success_rate"].shape, result.curve_run.tolist()
+    (torch.Size([2]), [[0, 0, 0], [0, 1, 2]])
     """
 
     def __init__(
