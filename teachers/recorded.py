@@ -21,9 +21,11 @@ class RecordedTeacher:
     """Replays the advice of a log, run by run, and recorded demonstrations in order.
 
     advice_log_path: a JSONL advice log (written by any teacher's ``AdviceLog`` or the F3MRP page);
-    demonstrations: a list of rollouts ``[E, B, T]``, or a path the env's demonstration-file loader
-    (``aopi_torch.teachers.demo_files``) reads, or None. Each advice record carries the fingerprint of
-    the execution it was given on; ``advise`` refuses a rollout whose execution does not match.
+    demonstrations: a list of rollouts ``[E, B, T]`` (each ``demonstrate`` call returns the next), or
+    the path of a demonstration file (``aopi_torch.teachers.demo_files``, N recordings ``[N, T]``:
+    each call takes the next E·B recordings, in file order), or None. Each advice record carries the
+    fingerprint of the execution it was given on; ``advise`` refuses a rollout whose execution does not
+    match. ``demonstrate`` refuses goals other than the recorded ones.
 
     >>> import tempfile, os
     >>> from aopi_torch.teachers import AdviceLog
@@ -49,8 +51,10 @@ class RecordedTeacher:
         self._by_run: dict[int, list[dict[str, Any]]] = {}
         for rec in records:
             self._by_run.setdefault(int(rec["run"]), []).append(rec)
+        self._pool: TensorDict | None = None  # recordings [N, T] of a demonstration file
         if isinstance(demonstrations, (str, Path)):
-            demonstrations = _load_demonstrations(demonstrations)
+            self._pool = _load_demonstrations(demonstrations)
+            demonstrations = None
         self._demos = list(demonstrations or [])
         self._next_demo = 0
 
@@ -90,26 +94,42 @@ class RecordedTeacher:
         )
 
     def demonstrate(self, goals: torch.Tensor) -> TensorDict:
-        """The next recorded demonstration; its goals must equal ``goals [E, B, 3]``."""
+        """The next recorded demonstration(s); their goals must equal ``goals [E, B, 3]``."""
+        if self._pool is not None:
+            return self._from_pool(torch.as_tensor(goals, dtype=torch.float32))
         if self._next_demo >= len(self._demos):
             raise ValueError(f"no recorded demonstration left (had {len(self._demos)})")
         demo = self._demos[self._next_demo]
-        recorded = demo["goal"][..., 0, :] if demo["goal"].dim() == goals.dim() + 1 else demo["goal"]
+        recorded = _goals_of(demo, goals)
         if recorded.shape != goals.shape or not torch.allclose(recorded.to(goals.dtype), goals, atol=1e-5):
             raise ValueError(f"recorded demonstration {self._next_demo} was given for other goals "
                              f"(shape {tuple(recorded.shape)} vs requested {tuple(goals.shape)})")
         self._next_demo += 1
         return demo
 
+    def _from_pool(self, goals: torch.Tensor) -> TensorDict:
+        pool = self._pool
+        assert pool is not None
+        n = goals[..., 0].numel()
+        left = pool.batch_size[0] - self._next_demo
+        if n > left:
+            raise ValueError(f"asked for {n} demonstrations, {left} recorded ones left")
+        demo = pool[self._next_demo:self._next_demo + n]
+        recorded = demo["goal"][:, 0].reshape(goals.shape)
+        if not torch.allclose(recorded, goals, atol=1e-4):
+            raise ValueError(f"recorded demonstrations {self._next_demo}..{self._next_demo + n - 1} were given "
+                             "for other goals")
+        self._next_demo += n
+        return demo.reshape(*goals.shape[:-1], demo.batch_size[-1])
 
-def _load_demonstrations(path: str | Path) -> list[TensorDict]:
+
+def _goals_of(demo: TensorDict, goals: torch.Tensor) -> torch.Tensor:
+    return demo["goal"][..., 0, :] if demo["goal"].dim() == goals.dim() + 1 else demo["goal"]
+
+
+def _load_demonstrations(path: str | Path) -> TensorDict:
     try:
-        from . import demo_files
+        from .demo_files import load_demonstrations
     except ImportError as err:
-        raise ValueError(f"cannot load demonstrations from {path}: no teachers.demo_files module") from err
-    for name in ("load_demonstrations", "load_demos", "load"):
-        loader = getattr(demo_files, name, None)
-        if loader is not None:
-            out = loader(path)
-            return list(out) if isinstance(out, (list, tuple)) else [out]
-    raise ValueError(f"cannot load demonstrations from {path}: teachers.demo_files has no loader")
+        raise ValueError(f"cannot load demonstrations from {path}: no teachers.demo_files loader") from err
+    return load_demonstrations(path)

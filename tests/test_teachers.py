@@ -166,3 +166,21 @@ def test_recorded_demonstrations_replay_in_order():
     assert teacher.demonstrate(demos[1]["goal"][:, :, 0]) is demos[1]
     with pytest.raises(ValueError, match="no recorded demonstration left"):
         teacher.demonstrate(demos[1]["goal"][:, :, 0])
+
+
+def test_recorded_demonstrations_from_a_demonstration_file(tmp_path):
+    from aopi_torch.teachers.demo_files import save_demonstrations
+
+    ro = synthetic_rollout(E=1, B=4, T=8, lengths=[[8, 6, 7, 5]], seed=9)[0]  # [4, T]: four recordings
+    path = tmp_path / "demos.csv"
+    save_demonstrations(ro, path)
+    teacher = RecordedTeacher(None, demonstrations=path)
+    goals = ro["goal"][:, 0]
+    first = teacher.demonstrate(goals[:2].reshape(1, 2, 3))
+    assert first.batch_size[:2] == (1, 2)
+    torch.testing.assert_close(first["action"][0, 1, :6], ro["action"][1, :6])
+    with pytest.raises(ValueError, match="other goals"):
+        teacher.demonstrate(goals[:2].reshape(1, 2, 3))
+    assert teacher.demonstrate(goals[2:].reshape(1, 2, 3))["valid"][0].sum(-1).tolist() == [7, 5]
+    with pytest.raises(ValueError, match="recorded ones left"):
+        teacher.demonstrate(goals[:1].reshape(1, 1, 3))
