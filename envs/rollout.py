@@ -16,6 +16,7 @@ final pose, odometry and observation, zero action, and repeats the last reward a
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 
@@ -23,7 +24,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from .features import positioning_features
+from .features import positioning_features, wrap_angle
 from .segway import (
     DEFAULT_PARAMS,
     INIT_NOISE_DIM,
@@ -33,6 +34,7 @@ from .segway import (
     SegwayParams,
     SegwayState,
     initial_state,
+    positioning_reward,
     segway_step,
 )
 
@@ -94,40 +96,42 @@ def rollout_from_state(
     goals = torch.as_tensor(goals, dtype=torch.float32)
     batch = goals.shape[:-1]
     t_max = int(max_steps)
+    # the dynamics and the recording run in inference mode (about 20% less per-kernel overhead at small
+    # batches); the policy runs outside it, so a regressor never caches an inference tensor
+    inference = torch.inference_mode()
     with torch.no_grad(), single_thread():
-        state = initial_state(goals, torch.randn((*batch, INIT_NOISE_DIM), generator=generator), c)
-        obs = positioning_features(state.odom, goals)
-        poses_buf = torch.empty((t_max + 1, *batch, 2, 3))
+        # time-major buffers: every per-step write is one contiguous copy; the output views them
+        poses_buf = torch.empty((t_max + 1, *batch, 2, 3))  # row t+1: after step t
         obs_buf = torch.empty((t_max + 1, *batch, 3))
         act_buf = torch.empty((t_max, *batch, 2))
         vel_buf = torch.empty((t_max, *batch, 2))
-        rew_buf = torch.empty((t_max, *batch))
         term_buf = torch.empty((t_max, *batch), dtype=torch.bool)
-        trunc_buf = torch.empty((t_max, *batch), dtype=torch.bool)
         noise = torch.empty((*batch, NOISE_DIM))
-        poses_buf[0] = state.poses
-        obs_buf[0] = obs
-        alive = torch.ones(batch, dtype=torch.bool)
+        ended = torch.zeros(batch, dtype=torch.bool)
+        rows = tuple(zip(act_buf, vel_buf, poses_buf[1:], obs_buf[1:], term_buf))  # per-step views, once
+        with inference:
+            state = initial_state(goals, torch.randn((*batch, INIT_NOISE_DIM), generator=generator), c)
+            obs = positioning_features(state.odom, goals)
+            poses_buf[0] = state.poses
+            obs_buf[0] = obs
         n = 0
-        for t in range(t_max):
-            action = torch.clamp(act_fn(obs, state, t), c.act_low, c.act_high)
-            act_buf[t] = action
-            noise.normal_(generator=generator)
-            state, obs, reward, term, trunc = segway_step(state, action, noise, c, t_max)
-            poses_buf[t + 1] = state.poses
-            obs_buf[t + 1] = obs
-            vel_buf[t] = state.vel
-            rew_buf[t] = reward
-            term_buf[t] = term
-            trunc_buf[t] = trunc
-            n = t + 1
-            alive &= ~(term | trunc)
-            if not bool(alive.any()):
-                break
-        return _assemble(
-            poses_buf[: n + 1], obs_buf[: n + 1], act_buf[:n], vel_buf[:n], rew_buf[:n],
-            term_buf[:n], trunc_buf[:n], goals, c.dt_s, batch,
-        )  # fmt: skip
+        for t, (act_t, vel_t, poses_t, obs_t, term_t) in enumerate(rows):
+            action = act_fn(obs, state, t)
+            with inference:
+                action = torch.clamp(action.to(torch.float32), c.act_low, c.act_high)
+                noise.normal_(generator=generator)
+                state, obs, term = segway_step(state, action, noise, c, clip=False)
+                act_t.copy_(action)
+                vel_t.copy_(state.vel)
+                poses_t.copy_(state.poses)
+                obs_t.copy_(obs)
+                term_t.copy_(term)
+                ended |= term
+                n = t + 1
+                if t % 4 == 3 and bool(ended.all()):
+                    break
+        bufs = (poses_buf[: n + 1], obs_buf[: n + 1], act_buf[:n], vel_buf[:n], term_buf[:n])
+        return _assemble(*bufs, goals, c, batch, time_limit=n == t_max)
 
 
 def _assemble(
@@ -135,57 +139,73 @@ def _assemble(
     obs: torch.Tensor,
     act: torch.Tensor,
     vel: torch.Tensor,
-    rew: torch.Tensor,
     term: torch.Tensor,
-    trunc: torch.Tensor,
     goals: torch.Tensor,
-    dt_s: float,
+    c: SegwayConstants,
     batch: torch.Size,
+    *,
+    time_limit: bool,
 ) -> TensorDict:
-    """Time-major buffers ``[n(+1), *batch, ...]`` -> batch-major TensorDict ``[*batch, n]``, padding
-    after each episode's end filled with its final values (one gather per buffer)."""
-    n = act.shape[0]
+    """Time-major buffers ``[n(+1), *batch, ...]`` -> TensorDict ``[*batch, n]`` of views of them (no
+    transposing copy: the tensors are time-major in memory, i.e. not contiguous; ``.contiguous()`` makes
+    them so). Padding after each episode's end is filled in place (final pose, odometry and observation;
+    zero action and velocity), skipped when no episode ended early; headings are wrapped and rewards
+    scored here, once for the whole trajectory."""
+    n = term.shape[0]
     nb = batch.numel()
-    done = term | trunc  # [n, *batch]
-    flat = lambda x: x.reshape(x.shape[0], nb, *x.shape[1 + len(batch) :])
-    done_f = flat(done)
-    # episode length: index of the first done step + 1 (n when never done)
-    first_done = torch.where(done_f.any(0), done_f.to(torch.uint8).argmax(0), n - 1)  # [nb]
+    term_f = term.reshape(n, nb)
+    trunc_f = torch.zeros_like(term_f)
+    if time_limit:
+        trunc_f[-1] = True  # the step that reaches max_steps
+    done_f = term_f | trunc_f
+    # episode length: index of the first done step + 1 (every episode has one: max_steps or a stop)
+    first_done = done_f.to(torch.uint8).argmax(0)  # [nb]
     length = first_done + 1
+    n = int(length.max())  # the loop checks for the end every few steps: trim to the longest episode
+    poses, obs, act, vel = poses[: n + 1], obs[: n + 1], act[:n], vel[:n]
+    flags = torch.stack([term_f[:n], trunc_f[:n], done_f[:n]], dim=-1)  # [n, nb, 3]
     steps = torch.arange(n + 1)
-    idx_ext = torch.minimum(steps.unsqueeze(0), length.unsqueeze(1))  # [nb, n+1]: t, frozen after end
-    idx_cur = torch.minimum(steps[:n].unsqueeze(0), first_done.unsqueeze(1))  # [nb, n]
-    b = torch.arange(nb).unsqueeze(1)
-    valid = steps[:n].unsqueeze(0) < length.unsqueeze(1)  # [nb, n]
-    poses_e = flat(poses)[idx_ext, b]  # [nb, n+1, 2, 3]
-    obs_e = flat(obs)[idx_ext, b]  # [nb, n+1, 3]
-    action = flat(act)[idx_cur, b] * valid.unsqueeze(-1)
+    valid = steps[:n].unsqueeze(1) < length  # [n, nb]
+    poses_f, obs_f = poses.reshape(n + 1, nb, 6), obs.reshape(n + 1, nb, 3)  # views
+    theta = poses_f[..., 2::3]  # true and odometry headings, continuous
+    lo, hi = torch.aminmax(theta)
+    if float(hi) > math.pi or float(lo) <= -math.pi:
+        theta.copy_(wrap_angle(theta))
+    if not bool(valid.all()):
+        rows = torch.arange(nb)
+        keep = (steps.unsqueeze(1) <= length).unsqueeze(-1)  # [n+1, nb, 1]: row `length` is the final state
+        for buf in (poses_f, obs_f):
+            torch.where(keep, buf, buf[length, rows].unsqueeze(0), out=buf)
+        mask = valid.reshape(n, *batch, 1)
+        act.mul_(mask)
+        vel.mul_(mask)
+        flags = torch.where(valid.unsqueeze(-1), flags, flags[first_done, rows].unsqueeze(0))
+    d = len(batch)
+    bm = lambda x: x.movedim(0, d)
     out_shape = (*batch, n)
-    unflat = lambda x: x.reshape(*out_shape, *x.shape[2:])
-    reward = unflat(flat(rew)[idx_cur, b].unsqueeze(-1))
-    done_o = unflat(done_f[idx_cur, b].unsqueeze(-1))
-    term_o = unflat(flat(term)[idx_cur, b].unsqueeze(-1))
-    trunc_o = unflat(flat(trunc)[idx_cur, b].unsqueeze(-1))
-    poses_e = poses_e.reshape(*batch, n + 1, 2, 3)
-    obs_e = obs_e.reshape(*batch, n + 1, 3)
-    td = TensorDict(
+    poses_bm, obs_bm = bm(poses), bm(obs)
+    goal = goals.unsqueeze(-2).expand(*out_shape, 3)
+    reward = bm(positioning_reward(poses[1:, ..., 0, :], goals, c).unsqueeze(-1))  # time-major: dense
+    flags = bm(flags.reshape(n, *batch, 3))
+    term_o, trunc_o, done_o = (flags[..., i : i + 1] for i in range(3))
+    return TensorDict(
         {
-            "observation": obs_e[..., :n, :],
-            "action": unflat(action),
-            "pose": poses_e[..., :n, 0, :],
-            "odom": poses_e[..., :n, 1, :],
-            "goal": goals.unsqueeze(-2).expand(*out_shape, 3).contiguous(),
-            "velocity": unflat(flat(vel)[idx_cur, b]),
-            "time_s": (steps[:n].to(torch.float32) * dt_s).expand(*out_shape).contiguous(),
+            "observation": obs_bm[..., :n, :],
+            "action": bm(act),
+            "pose": poses_bm[..., :n, 0, :],
+            "odom": poses_bm[..., :n, 1, :],
+            "goal": goal,
+            "velocity": bm(vel),
+            "time_s": (steps[:n].to(torch.float32) * c.dt_s).expand(*out_shape),
             "reward": reward,
             "done": done_o,
             "terminated": term_o,
             "truncated": trunc_o,
-            "valid": unflat(valid),
+            "valid": bm(valid.reshape(n, *batch)),
             "next": {
-                "observation": obs_e[..., 1:, :],
-                "pose": poses_e[..., 1:, 0, :],
-                "odom": poses_e[..., 1:, 1, :],
+                "observation": obs_bm[..., 1:, :],
+                "pose": poses_bm[..., 1:, 0, :],
+                "odom": poses_bm[..., 1:, 1, :],
                 "reward": reward,
                 "done": done_o,
                 "terminated": term_o,
@@ -194,7 +214,6 @@ def _assemble(
         },
         batch_size=out_shape,
     )
-    return td
 
 
 def rollout(

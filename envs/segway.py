@@ -53,7 +53,10 @@ __all__ = [
     "SegwayParams",
     "SegwayState",
     "initial_state",
+    "positioning_reward",
     "segway_step",
+    "wrap_angle_lazy",
+    "wrap_poses",
 ]
 
 #: Standard normals consumed by one :func:`segway_step`: speed noise (v, ω), odometry slip (v, ω).
@@ -116,6 +119,11 @@ class SegwayConstants(NamedTuple):
     noise1: torch.Tensor  # [2]
     slip_var_t: torch.Tensor  # [2, 2] |vel| @ slip_var_t = slip variance of the odometry speeds
     stop_thresh: torch.Tensor  # [2]
+    phase: torch.Tensor  # [2] (π/2, 0): sin(θ + phase) = (cos θ, sin θ)
+    one: torch.Tensor  # 0-dim constants
+    zero: torch.Tensor
+    moving_t: torch.Tensor
+    stopped_steps_t: torch.Tensor
     moving_speed_mps: float
     stopped_steps: float
     heading_weight: float
@@ -139,6 +147,11 @@ class SegwayConstants(NamedTuple):
             noise1=t(p.speed_noise_frac, p.turn_noise_frac),
             slip_var_t=slip.T.contiguous(),
             stop_thresh=t(p.stopped_speed_mps, p.stopped_turn_radps),
+            phase=t(math.pi / 2, 0.0),
+            one=torch.tensor(1.0),
+            zero=torch.tensor(0.0),
+            moving_t=torch.tensor(p.moving_speed_mps),
+            stopped_steps_t=torch.tensor(float(p.stopped_steps)),
             moving_speed_mps=p.moving_speed_mps,
             stopped_steps=float(p.stopped_steps),
             heading_weight=p.reward_heading_weight_m_per_rad,
@@ -149,7 +162,7 @@ class SegwayConstants(NamedTuple):
 class SegwayState(NamedTuple):
     """Full simulator state, leading dims ``[*batch]``."""
 
-    poses: torch.Tensor  # [*, 2, 3] row 0 true pose, row 1 odometry (x, y, θ), θ wrapped to (-π, π]
+    poses: torch.Tensor  # [*, 2, 3] row 0 true pose, row 1 odometry (x, y, θ); θ continuous (not wrapped)
     ref: torch.Tensor  # [*, 2] rate-limited command (v, ω)
     body: torch.Tensor  # [*, 2] lagged speed of the base
     vel: torch.Tensor  # [*, 2] true ground speeds (v, ω) over the last step
@@ -157,15 +170,46 @@ class SegwayState(NamedTuple):
     goal: torch.Tensor  # [*, 3]
     still: torch.Tensor  # [*] float, consecutive steps below the stop thresholds
     moved: torch.Tensor  # [*] bool, has moved this episode
-    steps: torch.Tensor  # [*] int64, steps taken this episode
 
     @property
     def pose(self) -> torch.Tensor:
+        """True pose ``[*, 3]`` (θ continuous; wrap it with ``wrap_poses`` for output)."""
         return self.poses[..., 0, :]
 
     @property
     def odom(self) -> torch.Tensor:
+        """Odometry pose ``[*, 3]`` (θ continuous)."""
         return self.poses[..., 1, :]
+
+
+def wrap_poses(poses: torch.Tensor) -> torch.Tensor:
+    """Poses ``[..., 3]`` with θ wrapped to (-π, π] (a new tensor).
+
+    >>> wrap_poses(torch.tensor([1.0, 2.0, 4.0])).tolist()  # doctest: +ELLIPSIS
+    [1.0, 2.0, -2.283...]
+    """
+    return torch.cat([poses[..., :2], wrap_angle_lazy(poses[..., 2:])], dim=-1)
+
+
+def positioning_reward(pose: torch.Tensor, goal: torch.Tensor, c: SegwayConstants) -> torch.Tensor:
+    """Reward of a (true) pose ``[..., 3]``: ``-(e_xy + w·|e_θ|)``, ``w = c.heading_weight``. Returns ``[...]``.
+
+    >>> c = SegwayConstants.from_params(SegwayParams())
+    >>> positioning_reward(torch.zeros(3), torch.tensor([3.0, 4.0, 1.0]), c).item()
+    -5.5
+    """
+    dx, dy = goal[..., 0] - pose[..., 0], goal[..., 1] - pose[..., 1]
+    e_xy = torch.addcmul(dx * dx, dy, dy).sqrt()  # (hypot is several times slower on CPU)
+    e_theta = wrap_angle_lazy(goal[..., 2] - pose[..., 2]).abs()
+    return torch.add(e_xy, e_theta, alpha=c.heading_weight).neg()
+
+
+def wrap_angle_lazy(angle: torch.Tensor) -> torch.Tensor:
+    """:func:`wrap_angle`, skipped (returning ``angle`` itself) when every angle already lies in (-π, π]
+    — the common case for whole trajectories, where a check is much cheaper than the wrap."""
+    if bool(((angle > math.pi) | (angle <= -math.pi)).any()):
+        return wrap_angle(angle)
+    return angle
 
 
 def initial_state(goal: torch.Tensor, noise: torch.Tensor, c: SegwayConstants) -> SegwayState:
@@ -201,7 +245,6 @@ def initial_state(goal: torch.Tensor, noise: torch.Tensor, c: SegwayConstants) -
         goal=goal.to(torch.float32),
         still=goal.new_zeros(batch),
         moved=torch.zeros(batch, dtype=torch.bool),
-        steps=torch.zeros(batch, dtype=torch.int64),
     )
 
 
@@ -210,21 +253,24 @@ def segway_step(
     action: torch.Tensor,
     noise: torch.Tensor,
     c: SegwayConstants,
-    max_steps: int,
-) -> tuple[SegwayState, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    *,
+    clip: bool = True,
+) -> tuple[SegwayState, torch.Tensor, torch.Tensor]:
     """One control period of every environment: the single dynamics function of this package.
 
-    ``action`` ``[*batch, 2]`` commanded (v, ω), clipped to the bounds; ``noise`` ``[*batch, NOISE_DIM]``
-    standard normals. Returns ``(state, observation [*,3] from odometry, reward [*], terminated [*],
-    truncated [*])``. Pure tensor code, no Python loop over the batch.
+    ``action`` ``[*batch, 2]`` commanded (v, ω), clipped to the bounds (pass ``clip=False`` when it
+    already is); ``noise`` ``[*batch, NOISE_DIM]`` standard normals. Returns ``(state, observation
+    [*, 3] from odometry, terminated [*])`` (stopped after moving). The time limit and the reward
+    (:func:`positioning_reward`) are the caller's: the fast rollout scores a whole trajectory at once.
+    Pure tensor code, no Python loop over the batch; kept to few kernel calls (they dominate at small B).
 
     >>> c = SegwayConstants.from_params(SegwayParams(speed_noise_mps=0.0, speed_noise_frac=0.0))
     >>> s = initial_state(torch.tensor([[2.0, 0.0, 0.0]]), torch.zeros(1, INIT_NOISE_DIM), c)
-    >>> s, obs, rew, term, trunc = segway_step(s, torch.tensor([[1.0, 0.0]]), torch.zeros(1, 4), c, 300)
+    >>> s, obs, terminated = segway_step(s, torch.tensor([[1.0, 0.0]]), torch.zeros(1, 4), c)
     >>> bool(s.vel[0, 0] < 0)  # the balancing base first rolls back
     True
     """
-    a = torch.clamp(action, c.act_low, c.act_high)
+    a = torch.clamp(action, c.act_low, c.act_high) if clip else action
     ref = state.ref + torch.clamp(a - state.ref, c.neg_rate, c.rate)
     body = torch.lerp(state.body, ref, c.lag)
     vel = torch.lerp(body, ref, c.nmp)
@@ -233,27 +279,18 @@ def segway_step(
     vel_odom = (state.odom_gain * vel.unsqueeze(-2)).sum(-1)
     vel_odom = torch.addcmul(vel_odom, noise[..., 2:4], torch.sqrt(vel_abs @ c.slip_var_t))
     vels = torch.stack([vel, vel_odom], dim=-2)  # [*, 2 (true, odom), 2 (v, ω)]
-    dt = c.dt_s
-    theta = state.poses[..., 2]
-    w = vels[..., 1]
-    th_mid = torch.add(theta, w, alpha=0.5 * dt)
-    ds = vels[..., 0] * dt
-    dxy = ds.unsqueeze(-1) * torch.stack([torch.cos(th_mid), torch.sin(th_mid)], dim=-1)
-    new_theta = wrap_angle(torch.add(theta, w, alpha=dt))
-    poses = torch.cat([state.poses[..., :2] + dxy, new_theta.unsqueeze(-1)], dim=-1)
+    # unicycle, midpoint heading; (cos, sin) as one sin with a phase of (π/2, 0)
+    theta, v, w = state.poses[..., 2], vels[..., 0:1], vels[..., 1]
+    cos_sin = torch.sin(torch.add(theta, w, alpha=0.5 * c.dt_s).unsqueeze(-1) + c.phase)
+    xy = torch.addcmul(state.poses[..., :2], cos_sin, v, value=c.dt_s)
+    poses = torch.cat([xy, torch.add(theta, w, alpha=c.dt_s).unsqueeze(-1)], dim=-1)
 
-    still = torch.where((vel_abs < c.stop_thresh).all(-1), state.still + 1.0, 0.0)
-    moved = state.moved | (vel_abs[..., 0] > c.moving_speed_mps)
-    steps = state.steps + 1
-    terminated = moved & (still >= c.stopped_steps)
-    truncated = steps >= max_steps
-
-    goal = state.goal
-    obs = positioning_features(poses[..., 1, :], goal)
-    err = goal - poses[..., 0, :]
-    reward = -(torch.hypot(err[..., 0], err[..., 1]) + c.heading_weight * wrap_angle(err[..., 2]).abs())
-    new = SegwayState(poses, ref, body, vel, state.odom_gain, goal, still, moved, steps)
-    return new, obs, reward, terminated, truncated
+    # (tensor constants: an op with a Python scalar costs an extra conversion kernel)
+    still = torch.where((vel_abs < c.stop_thresh).all(-1), state.still + c.one, c.zero)
+    moved = state.moved | (vel_abs[..., 0] > c.moving_t)
+    terminated = moved & (still >= c.stopped_steps_t)
+    obs = positioning_features(poses[..., 1, :], state.goal)
+    return SegwayState(poses, ref, body, vel, state.odom_gain, state.goal, still, moved), obs, terminated
 
 
 def _where_state(mask: torch.Tensor, a: SegwayState, b: SegwayState) -> SegwayState:
@@ -302,6 +339,7 @@ class SegwayEnv(EnvBase):
         else:
             self.rng.manual_seed(seed)
         self._state: SegwayState | None = None
+        self._steps = torch.zeros(self.batch_size, dtype=torch.int64)  # steps taken this episode
         self._make_specs()
 
     def _make_specs(self) -> None:
@@ -334,16 +372,15 @@ class SegwayEnv(EnvBase):
             self.rng.manual_seed(seed)
 
     def _outputs(
-        self, s: SegwayState, obs: torch.Tensor, reward: torch.Tensor, term: torch.Tensor, trunc: torch.Tensor
+        self, s: SegwayState, obs: torch.Tensor, term: torch.Tensor, trunc: torch.Tensor
     ) -> TensorDict:
         return TensorDict(
             {
                 "observation": obs,
-                "pose": s.poses[..., 0, :].clone(),
-                "odom": s.poses[..., 1, :].clone(),
+                "pose": wrap_poses(s.poses[..., 0, :]),
+                "odom": wrap_poses(s.poses[..., 1, :]),
                 "goal": s.goal,
                 "velocity": s.vel,
-                "reward": reward.unsqueeze(-1),
                 "terminated": term.unsqueeze(-1),
                 "truncated": trunc.unsqueeze(-1),
                 "done": (term | trunc).unsqueeze(-1),
@@ -358,25 +395,22 @@ class SegwayEnv(EnvBase):
             goal = sample_goals(bs, bounds=self.goal_bounds, generator=self.rng)
         noise = torch.randn((*bs, INIT_NOISE_DIM), generator=self.rng)
         fresh = initial_state(goal.to(torch.float32).expand(*bs, 3), noise, self.consts)
+        steps = torch.zeros(bs, dtype=torch.int64)
         mask = tensordict.get("_reset", None) if tensordict is not None else None
         if mask is not None and self._state is not None:
-            fresh = _where_state(mask.reshape(bs), fresh, self._state)
-        self._state = fresh
-        obs = positioning_features(fresh.odom, fresh.goal)
-        err = fresh.goal - fresh.pose
-        reward = -(
-            torch.hypot(err[..., 0], err[..., 1]) + self.consts.heading_weight * wrap_angle(err[..., 2]).abs()
-        )
+            mask = mask.reshape(bs)
+            fresh = _where_state(mask, fresh, self._state)
+            steps = torch.where(mask, steps, self._steps)
+        self._state, self._steps = fresh, steps
         false = torch.zeros(bs, dtype=torch.bool)
-        out = self._outputs(fresh, obs, reward, false, false)
-        del out["reward"]
-        return out
+        return self._outputs(fresh, positioning_features(fresh.odom, fresh.goal), false, false)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         if self._state is None:
             raise RuntimeError("SegwayEnv.step called before reset")
-        noise = torch.randn((*self.batch_size, 4), generator=self.rng)
-        self._state, obs, reward, term, trunc = segway_step(
-            self._state, tensordict.get("action"), noise, self.consts, self.max_steps
-        )
-        return self._outputs(self._state, obs, reward, term, trunc)
+        noise = torch.randn((*self.batch_size, NOISE_DIM), generator=self.rng)
+        self._state, obs, term = segway_step(self._state, tensordict.get("action"), noise, self.consts)
+        self._steps = self._steps + 1
+        out = self._outputs(self._state, obs, term, self._steps >= self.max_steps)
+        out["reward"] = positioning_reward(self._state.pose, self._state.goal, self.consts).unsqueeze(-1)
+        return out

@@ -82,10 +82,10 @@ def test_partial_reset_keeps_other_envs_and_takes_given_goals():
     mask = torch.tensor([[False], [True], [False]])
     out = env.reset(TensorDict({"_reset": mask, "goal": new_goal}, [3]))
     s = env.state
-    assert torch.equal(s.odom[1], torch.zeros(3)) and int(s.steps[1]) == 0
+    assert torch.equal(s.odom[1], torch.zeros(3)) and int(env._steps[1]) == 0
     assert torch.equal(s.goal[1], new_goal[1])
     for i in (0, 2):
-        assert torch.equal(s.poses[i], before.poses[i]) and int(s.steps[i]) == 20
+        assert torch.equal(s.poses[i], before.poses[i]) and int(env._steps[i]) == 20
         assert torch.equal(s.goal[i], before.goal[i])
     assert torch.equal(out["odom"][1], torch.zeros(3))
     assert td.batch_size == torch.Size([3, 20])
@@ -358,3 +358,28 @@ def test_params_are_documented_values():
     assert p.wheel_separation_m == 0.54 and p.dt_s == pytest.approx(1 / 30)
     assert p.v_max_mps < 3.6  # indoor positioning speeds are far below the RMP's top speed
     assert dataclasses.replace(p, v_max_mps=0.5).v_max_mps == 0.5
+
+
+def test_numpy_reference_versions_match_the_torch_model():
+    """The bench's NumPy baselines simulate the same model (checked with every noise source off)."""
+    import numpy as np
+    from aopi_torch.envs.numpy_ref import SegwayNumpyBatch, SegwayNumpyEnv
+
+    steps = 120
+    td = rollout(SegwayEnv(seed=0, params=EXACT), go_to_goal, GOALS2, max_steps=steps, seed=0)
+    n = int(td["valid"].sum(-1).min())
+    assert n > 60
+    batch = SegwayNumpyBatch(2, params=EXACT, max_steps=steps, seed=0)
+    obs = batch.reset(GOALS2.numpy())
+    singles = [SegwayNumpyEnv(params=EXACT, max_steps=steps, seed=i) for i in range(2)]
+    s_obs = [e.reset(options={"goal": GOALS2[i].numpy()})[0] for i, e in enumerate(singles)]
+    for t in range(n):
+        assert np.allclose(obs, td["observation"][:, t].numpy(), atol=1e-4)
+        assert np.allclose(np.stack(s_obs), td["observation"][:, t].numpy(), atol=1e-4)
+        act = td["action"][:, t].numpy()
+        obs, reward, term, trunc = batch.step(act)
+        s_obs = [e.step(act[i])[0] for i, e in enumerate(singles)]
+        assert np.allclose(batch.poses[:, 0], td["next", "pose"][:, t].numpy(), atol=1e-4)
+        assert np.allclose(reward, td["reward"][:, t, 0].numpy(), atol=1e-4)
+        assert np.array_equal(term, td["terminated"][:, t, 0].numpy())
+    assert np.allclose([e.pose for e in singles], td["next", "pose"][:, n - 1].numpy(), atol=1e-4)

@@ -1,0 +1,201 @@
+"""Steps per second of the Segway positioning simulator, five ways, at several batch sizes.
+
+1. ``env.rollout``: torchrl's rollout of :class:`~aopi_torch.envs.SegwayEnv` (``break_when_any_done=False``);
+2. ``fast``: :func:`aopi_torch.envs.rollout` (records every key of the rollout contract);
+3. ``raw torch``: a bare loop over the same dynamics function (``segway_step``), nothing recorded;
+4. ``gym sync``: ``gymnasium.vector.SyncVectorEnv`` over a plain-Python single-robot version;
+5. ``numpy``: the same model hand-batched over NumPy arrays.
+
+Every variant runs the same observation-feedback policy (a robot circling toward its goal, so no
+episode ends inside the measured window) on one thread. Timings are noisy on a shared machine, so each
+number is the best of ``--repeats`` and the table prints ratios against baselines measured in the same
+run. Run: ``python scripts/bench_env.py [--batch 1 64 1024 8192] [--steps 100]``.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # every variant on one thread (numpy's matmul too)
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import argparse
+import math
+import time
+from collections.abc import Callable
+
+import numpy as np
+import torch
+from aopi_torch.envs import SegwayEnv, rollout
+from aopi_torch.envs.features import positioning_features
+from aopi_torch.envs.numpy_ref import SegwayNumpyBatch, SegwayNumpyEnv
+from aopi_torch.envs.segway import INIT_NOISE_DIM, NOISE_DIM, SegwayConstants, initial_state, segway_step
+
+GOAL = (2.5, 0.5, 0.3)
+
+
+# the benchmark policy: circle toward the goal, v = 0.6 + 0.2 cos(bearing), ω = 0.8 sin(bearing)
+# (v >= 0.4 m/s: no episode ends inside the window). Coefficients as tensors: in torch 2.13 every op with
+# a Python scalar also launches a scalar-conversion kernel.
+_GAIN, _OFFSET = torch.tensor([0.2, 0.8]), torch.tensor([0.6, 0.0])
+
+
+def policy_torch(obs: torch.Tensor) -> torch.Tensor:
+    bearing = obs[..., 1]
+    return torch.addcmul(_OFFSET, torch.stack([torch.cos(bearing), torch.sin(bearing)], -1), _GAIN)
+
+
+def policy_np(obs: np.ndarray) -> np.ndarray:
+    return np.stack([0.6 + 0.2 * np.cos(obs[..., 1]), 0.8 * np.sin(obs[..., 1])], -1).astype(np.float32)
+
+
+CLOCK = {"cpu": time.process_time, "wall": time.perf_counter}
+clock = time.process_time
+
+
+def best_rate(fn: Callable[[], int], repeats: int, min_time_s: float = 0.3) -> float:
+    """Best steps/s over ``repeats`` timed calls (each call repeated until ``min_time_s``)."""
+    best = 0.0
+    fn()  # warm up
+    for _ in range(repeats):
+        steps, t0 = 0, clock()
+        while True:
+            steps += fn()
+            dt = clock() - t0
+            if dt >= min_time_s:
+                break
+        best = max(best, steps / dt)
+    return best
+
+
+def bench_env_rollout(b: int, t: int) -> Callable[[], int]:
+    env = SegwayEnv(batch_size=[b], seed=0, max_steps=10 * t)
+    pol = lambda td: td.set("action", policy_torch(td["observation"]))
+
+    def run() -> int:
+        env.rollout(t, pol, break_when_any_done=False)
+        return b * t
+
+    return run
+
+
+def bench_fast(b: int, t: int) -> Callable[[], int]:
+    env = SegwayEnv(batch_size=[b], seed=0)
+    goals = torch.tensor(GOAL).expand(b, 3).contiguous()
+
+    def run() -> int:
+        td = rollout(env, policy_torch, goals, max_steps=t, seed=0)
+        assert td.shape[-1] == t and bool(td["valid"].all())
+        return b * t
+
+    return run
+
+
+def bench_raw(b: int, t: int) -> Callable[[], int]:
+    c = SegwayConstants.from_params(SegwayEnv(seed=0).params)
+    goals = torch.tensor(GOAL).expand(b, 3).contiguous()
+    gen = torch.Generator().manual_seed(0)
+
+    def run() -> int:
+        with torch.inference_mode():  # the cheapest torch mode (the fast path runs its dynamics in it too)
+            state = initial_state(goals, torch.randn((b, INIT_NOISE_DIM), generator=gen), c)
+            obs = positioning_features(state.odom, goals)
+            noise = torch.empty((b, NOISE_DIM))
+            for _ in range(t):
+                noise.normal_(generator=gen)
+                state, obs, _ = segway_step(state, policy_torch(obs), noise, c)
+        return b * t
+
+    return run
+
+
+def bench_gym(b: int, t: int) -> Callable[[], int]:
+    from gymnasium.vector import SyncVectorEnv
+
+    envs = SyncVectorEnv([lambda i=i: SegwayNumpyEnv(seed=i, max_steps=10 * t) for i in range(b)])
+    goal = np.float32(GOAL)
+
+    def run() -> int:
+        obs, _ = envs.reset(seed=0, options={"goal": goal})
+        for _ in range(t):
+            obs, *_ = envs.step(policy_np(obs))
+        return b * t
+
+    return run
+
+
+def bench_numpy(b: int, t: int) -> Callable[[], int]:
+    sim = SegwayNumpyBatch(b, seed=0, max_steps=10 * t)
+    goals = np.tile(np.float32(GOAL), (b, 1))
+
+    def run() -> int:
+        obs = sim.reset(goals)
+        for _ in range(t):
+            obs, *_ = sim.step(policy_np(obs))
+        return b * t
+
+    return run
+
+
+def fmt(rate: float) -> str:
+    if rate >= 1e6:
+        return f"{rate / 1e6:.2f} M"
+    return f"{rate / 1e3:.1f} k"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--batch", type=int, nargs="+", default=[1, 64, 1024, 8192])
+    ap.add_argument("--steps", type=int, default=100, help="steps per rollout")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument(
+        "--gym-max-batch", type=int, default=1024, help="skip gymnasium above this batch (too slow)"
+    )
+    ap.add_argument(
+        "--clock",
+        choices=["cpu", "wall"],
+        default="cpu",
+        help="cpu: process CPU time (robust when other processes share the cores); wall: elapsed time",
+    )
+    args = ap.parse_args()
+    global clock
+    clock = CLOCK[args.clock]
+    torch.set_num_threads(1)  # one thread: best at every batch size here, robust on a shared machine
+    print(f"torch {torch.__version__}, numpy {np.__version__}, 1 thread, {args.steps} steps per rollout, "
+          f"best of {args.repeats}; steps/s = batch x steps / {args.clock} time")  # fmt: skip
+    header = (
+        f"{'B':>6} | {'env.rollout':>11} | {'fast':>9} | {'raw torch':>9} | {'gym sync':>9} | {'numpy':>9} |"
+    )
+    ratios = " fast/raw | fast/env.rollout | fast/gym | fast/numpy"
+    print(header + ratios)
+    for b in args.batch:
+        t = args.steps
+        r = {
+            "env": best_rate(bench_env_rollout(b, t), args.repeats),
+            "fast": best_rate(bench_fast(b, t), args.repeats),
+            "raw": best_rate(bench_raw(b, t), args.repeats),
+            "numpy": best_rate(bench_numpy(b, t), args.repeats),
+        }
+        r["gym"] = (
+            best_rate(bench_gym(b, max(10, t // max(1, b // 64))), args.repeats, min_time_s=0.2)
+            if b <= args.gym_max_batch
+            else math.nan
+        )
+        gym_s = fmt(r["gym"]) if r["gym"] == r["gym"] else "skipped"
+        fast_gym = f"{r['fast'] / r['gym']:8.1f}x" if r["gym"] == r["gym"] else "     n/a"
+        print(
+            f"{b:>6} | {fmt(r['env']):>11} | {fmt(r['fast']):>9} | {fmt(r['raw']):>9} | {gym_s:>9} | "
+            f"{fmt(r['numpy']):>9} | {r['raw'] / r['fast']:7.2f}x slower | {r['fast'] / r['env']:15.1f}x | "
+            f"{fast_gym} | {r['fast'] / r['numpy']:9.2f}x"
+        )
+    print(
+        "fast/raw = how much slower the recording fast path is than the bare dynamics loop (target <= 1.5x at"
+    )
+    print(
+        "B >= 1024); fast/gym target >= 5x at B = 64; fast/numpy target >= 1x at B = 8192. gym sync is not run"
+    )
+    print(f"above B = {args.gym_max_batch} (one Python env per robot: minutes per rollout).")
+
+
+if __name__ == "__main__":
+    main()
