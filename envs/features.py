@@ -59,5 +59,7 @@ def positioning_features(pose: torch.Tensor, goal: torch.Tensor) -> torch.Tensor
     dy = goal[..., 1] - pose[..., 1]
     dist_sq = dx * dx + dy * dy
     # bearing and heading difference wrapped in one call (elementwise: the same values, half the kernels)
-    angles = wrap_angle(torch.stack([torch.atan2(dy, dx) - pose[..., 2], goal[..., 2] - pose[..., 2]], dim=-1))
+    angles = wrap_angle(
+        torch.stack([torch.atan2(dy, dx) - pose[..., 2], goal[..., 2] - pose[..., 2]], dim=-1)
+    )
     return torch.cat([dist_sq.unsqueeze(-1), angles], dim=-1)

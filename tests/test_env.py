@@ -377,7 +377,7 @@ def test_numpy_reference_versions_match_the_torch_model():
         assert np.allclose(obs, td["observation"][:, t].numpy(), atol=1e-4)
         assert np.allclose(np.stack(s_obs), td["observation"][:, t].numpy(), atol=1e-4)
         act = td["action"][:, t].numpy()
-        obs, reward, term, trunc = batch.step(act)
+        obs, reward, term, _ = batch.step(act)
         s_obs = [e.step(act[i])[0] for i, e in enumerate(singles)]
         assert np.allclose(batch.poses[:, 0], td["next", "pose"][:, t].numpy(), atol=1e-4)
         assert np.allclose(reward, td["reward"][:, t, 0].numpy(), atol=1e-4)
