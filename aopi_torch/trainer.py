@@ -373,14 +373,21 @@ class Trainer:
             kw["max_steps"] = self.config.max_steps
         return SegwayEnv(batch_size=batch_size, **kw)
 
-    def _rollout(self, env: Any, goals: torch.Tensor) -> TensorDict:
+    def _rollout(self, env: Any, goals: torch.Tensor, experiments: torch.Tensor | None = None) -> TensorDict:
+        """Execute the current policies on ``goals [E, B, 3]``, or only experiments ``experiments [E']``
+        on ``goals [E', B, 3]`` (then the rollout is ``[E', B, T]`` and ends when *those* are done)."""
         from .envs import rollout
 
         reg = self.regressor
+        E = self.E
 
         def policy(obs: torch.Tensor) -> torch.Tensor:
             with torch.no_grad():
-                return reg.predict(obs)
+                if experiments is None:
+                    return reg.predict(obs)
+                full = obs.new_zeros(E, *obs.shape[1:])  # the batched regressor answers for all E
+                full[experiments] = obs
+                return reg.predict(full)[experiments]
 
         return rollout(env, policy, goals, max_steps=self.config.max_steps)
 
@@ -510,21 +517,27 @@ class Trainer:
             goals_s = self.goal_sets.practice[:, (r - 1) * B : r * B]  # [S, B, 3], without replacement
 
             if bool(fb_mode.any()):
-                # execute (lines 4-9), then advise (line 10) on the executions that get feedback
-                ro = self._rollout(practice_env, goals_s[self.seed_index])
+                # execute (lines 4-9) the experiments that get feedback, then advise (line 10)
                 sub = fb_mode.nonzero().flatten()
-                # show the teacher only these executions, trimmed to their own longest valid length
-                t_sub = int(ro["valid"][sub].sum(-1).max())
-                advice = self.teacher.advise(ro[sub][..., : max(t_sub, 1)], run=r)
+                ro = self._rollout(practice_env, goals_s[self.seed_index[sub]], experiments=sub)
+                advice = self.teacher.advise(ro, run=r)  # exp indexes into sub
                 if advice.batch_size[0] > 0:
-                    advice = advice.clone()
-                    advice["exp"] = sub[advice["exp"]]
                     from .f3mrp import corrections
 
-                    rows = corrections(ro, advice, run=r, operators=ops)  # lines 11-18
-                    self.dataset.append(**rows)
+                    rows = corrections(ro, advice, run=r, operators=ops)  # lines 11-18, [E', M]
+                    full: dict[str, Any] = {}
+                    for key, v in rows.items():
+                        if isinstance(v, torch.Tensor):
+                            fill = -1 if key == "operator" else 0
+                            t = torch.full((E, *v.shape[1:]), fill, dtype=v.dtype)
+                            t[sub] = v
+                            full[key] = t
+                        else:
+                            full[key] = v
+                    self.dataset.append(**full)
+                    exp = sub[advice["exp"]]
                     op_counts[:, r] = torch.bincount(
-                        advice["exp"] * n_ops + advice["operator"], minlength=E * n_ops
+                        exp * n_ops + advice["operator"], minlength=E * n_ops
                     ).reshape(E, n_ops)
             if bool(demo_mode.any()):
                 # M-Demo: the teacher demonstrates the practice goal; the whole demonstration joins D
