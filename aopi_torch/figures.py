@@ -167,13 +167,14 @@ def ground_paths_image(
     success: torch.Tensor | None = None,
     *,
     size: int = 256,
-    margin_m: float = 0.3,
+    margin_m: float = 1.0,
 ) -> torch.Tensor:
     """Rasterised true ground paths of E experiments' executions, one image each (vectorised, no matplotlib).
 
     pose: ``[E, B, T, 3]``; valid: ``[E, B, T]`` bool; goal: ``[E, B, 3]``; success: ``[E, B]`` bool.
     Returns ``uint8 [E, 3, size, size]`` (CHW, for ``SummaryWriter.add_image``): successful paths green,
-    failed ones red, goals black, the start blue, a light 1 m grid; +y is up, one scale for all E.
+    failed ones red, goals black, the start blue, a light 1 m grid; +y is up, one scale for all E (the
+    goals and the start plus ``margin_m``; path points outside it are not drawn).
 
     >>> img = ground_paths_image(torch.zeros(2, 1, 4, 3), torch.ones(2, 1, 4, dtype=torch.bool),
     ...                          torch.tensor([[[1.0, 0.5, 0.0]]] * 2))
@@ -185,7 +186,8 @@ def ground_paths_image(
     valid = valid.detach().bool()
     E = pose.shape[0]
     ok = torch.ones(valid.shape[:2], dtype=torch.bool) if success is None else success.detach().bool()
-    pts = torch.cat([pose[..., :2][valid], goal[..., :2].reshape(-1, 2), torch.zeros(1, 2)])
+    # the view: the goals and the start, plus a margin (paths that wander off it are clipped)
+    pts = torch.cat([goal[..., :2].reshape(-1, 2), torch.zeros(1, 2)])
     lo = pts.amin(0) - margin_m
     hi = pts.amax(0) + margin_m
     span = float((hi - lo).max())
@@ -211,9 +213,10 @@ def ground_paths_image(
 
     # paths: every valid step is a pixel (≤ 3 cm apart at 30 Hz, about a pixel at this scale)
     row, col = to_px(pose[..., :2])  # [E, B, T]
+    inside = valid & ((pose[..., :2] >= lo) & (pose[..., :2] <= lo + span)).all(-1)
     e_idx = torch.arange(E)[:, None, None].expand(valid.shape)
-    where = lin(e_idx, row, col)[valid]
-    b_ok = ok[:, :, None].expand(valid.shape)[valid]
+    where = lin(e_idx, row, col)[inside]
+    b_ok = ok[:, :, None].expand(valid.shape)[inside]
     palette = torch.tensor([[210, 0, 0], [0, 150, 0]], dtype=torch.uint8)
     flat[where] = palette[b_ok.long()]
     # goals (3x3 black) and the start (5x5 blue)
