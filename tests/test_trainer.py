@@ -225,6 +225,11 @@ def test_tensorboard_tags_and_run_folders(tmp_path):
     assert "eval/ground_paths" in acc.Tags()["images"]
     assert [e.step for e in acc.Scalars("data/size")] == [0, 1, 2]
     assert [e.step for e in acc.Scalars("eval/success_rate")] == [0, 2]  # run 0 and the final policy
+    from tensorboard.plugins.hparams import plugin_data_pb2
+
+    start = acc.PluginTagToContent("hparams")["_hparams_/session_start_info"]
+    hp = plugin_data_pb2.HParamsPluginData.FromString(start).session_start_info.hparams
+    assert hp["variant"].string_value == "fb" and hp["practice_runs"].number_value == 2
     base = EventAccumulator(str(tmp_path / "base-seed0"))
     base.Reload()
     assert [e.step for e in base.Scalars("eval/success_rate")] == [0, 0]
