@@ -10,8 +10,14 @@ Per step ``t`` the rollout holds: ``observation`` (from odometry, before acting)
 command executed at t, clipped to the bounds), ``pose`` (true), ``odom`` (believed), ``goal``,
 ``velocity`` (true speeds over step t), ``time_s`` (t·dt), ``reward``, ``done`` / ``terminated`` /
 ``truncated`` (after step t), ``valid`` (step t happened), and ``("next", "pose" | "odom" |
-"observation")`` after the step. ``valid`` is a prefix mask: after an episode ends its padding holds the
-final pose, odometry and observation, zero action, and repeats the last reward and done flags.
+"observation")`` after the step; headings wrapped to (-π, π]. ``valid`` is a prefix mask: after an
+episode ends its padding holds the final pose, odometry and observation, zero action and velocity, and
+repeats the last reward and done flags; ``T`` is the longest episode.
+
+Layout: the tensors are views of the time-major buffers the loop wrote (``[T, *batch, ...]`` in memory),
+so they are not contiguous (``td.contiguous()`` copies them into ``[*batch, T, ...]`` order); ``goal``
+and ``time_s`` are expanded views. The policy runs under ``torch.no_grad()``; the dynamics and the
+recording under ``torch.inference_mode()`` on one intra-op thread (both restored afterwards).
 """
 
 from __future__ import annotations
@@ -108,14 +114,15 @@ def rollout_from_state(
         term_buf = torch.empty((t_max, *batch), dtype=torch.bool)
         noise = torch.empty((*batch, NOISE_DIM))
         ended = torch.zeros(batch, dtype=torch.bool)
-        rows = tuple(zip(act_buf, vel_buf, poses_buf[1:], obs_buf[1:], term_buf))  # per-step views, once
+        theta_buf = torch.empty((t_max, *batch, 2))  # headings again, densely: a cheap range check later
+        rows = tuple(zip(act_buf, vel_buf, poses_buf[1:], obs_buf[1:], term_buf, theta_buf))  # views, once
         with inference:
             state = initial_state(goals, torch.randn((*batch, INIT_NOISE_DIM), generator=generator), c)
             obs = positioning_features(state.odom, goals)
             poses_buf[0] = state.poses
             obs_buf[0] = obs
         n = 0
-        for t, (act_t, vel_t, poses_t, obs_t, term_t) in enumerate(rows):
+        for t, (act_t, vel_t, poses_t, obs_t, term_t, theta_t) in enumerate(rows):
             action = act_fn(obs, state, t)
             with inference:
                 action = torch.clamp(action.to(torch.float32), c.act_low, c.act_high)
@@ -126,11 +133,12 @@ def rollout_from_state(
                 poses_t.copy_(state.poses)
                 obs_t.copy_(obs)
                 term_t.copy_(term)
+                theta_t.copy_(state.poses[..., 2])
                 ended |= term
                 n = t + 1
                 if t % 4 == 3 and bool(ended.all()):
                     break
-        bufs = (poses_buf[: n + 1], obs_buf[: n + 1], act_buf[:n], vel_buf[:n], term_buf[:n])
+        bufs = (poses_buf[: n + 1], obs_buf[: n + 1], act_buf[:n], vel_buf[:n], term_buf[:n], theta_buf[:n])
         return _assemble(*bufs, goals, c, batch, time_limit=n == t_max)
 
 
@@ -140,6 +148,7 @@ def _assemble(
     act: torch.Tensor,
     vel: torch.Tensor,
     term: torch.Tensor,
+    theta: torch.Tensor,
     goals: torch.Tensor,
     c: SegwayConstants,
     batch: torch.Size,
@@ -163,14 +172,13 @@ def _assemble(
     length = first_done + 1
     n = int(length.max())  # the loop checks for the end every few steps: trim to the longest episode
     poses, obs, act, vel = poses[: n + 1], obs[: n + 1], act[:n], vel[:n]
-    flags = torch.stack([term_f[:n], trunc_f[:n], done_f[:n]], dim=-1)  # [n, nb, 3]
     steps = torch.arange(n + 1)
     valid = steps[:n].unsqueeze(1) < length  # [n, nb]
+    flags = [term_f[:n], trunc_f[:n], done_f[:n]]
     poses_f, obs_f = poses.reshape(n + 1, nb, 6), obs.reshape(n + 1, nb, 3)  # views
-    theta = poses_f[..., 2::3]  # true and odometry headings, continuous
-    lo, hi = torch.aminmax(theta)
+    lo, hi = torch.aminmax(theta[:n])  # headings after each step (the start is within (-π, π])
     if float(hi) > math.pi or float(lo) <= -math.pi:
-        theta.copy_(wrap_angle(theta))
+        poses_f[..., 2::3] = wrap_angle(poses_f[..., 2::3])
     if not bool(valid.all()):
         rows = torch.arange(nb)
         keep = (steps.unsqueeze(1) <= length).unsqueeze(-1)  # [n+1, nb, 1]: row `length` is the final state
@@ -179,15 +187,14 @@ def _assemble(
         mask = valid.reshape(n, *batch, 1)
         act.mul_(mask)
         vel.mul_(mask)
-        flags = torch.where(valid.unsqueeze(-1), flags, flags[first_done, rows].unsqueeze(0))
+        flags = [torch.where(valid, f, f[first_done, rows]) for f in flags]
     d = len(batch)
     bm = lambda x: x.movedim(0, d)
     out_shape = (*batch, n)
     poses_bm, obs_bm = bm(poses), bm(obs)
     goal = goals.unsqueeze(-2).expand(*out_shape, 3)
     reward = bm(positioning_reward(poses[1:, ..., 0, :], goals, c).unsqueeze(-1))  # time-major: dense
-    flags = bm(flags.reshape(n, *batch, 3))
-    term_o, trunc_o, done_o = (flags[..., i : i + 1] for i in range(3))
+    term_o, trunc_o, done_o = (bm(f.reshape(n, *batch, 1)) for f in flags)
     return TensorDict(
         {
             "observation": obs_bm[..., :n, :],

@@ -23,6 +23,12 @@ driven and, more steeply, with the angle turned (wheel scrub). The believed head
 on turns (the source: the robot "is highly sensitive to the accumulation of rotational dead reckoning
 error"). The robot observes only odometry; ``pose`` is the truth, for evaluation.
 
+Episodes: the robot starts near the origin (σ 2 cm, 0.02 rad) heading 0, its odometry at exactly 0.
+An episode terminates when the robot has stopped after moving (true |v| once above 0.1 m/s, then
+|v| < 0.03 m/s and |ω| < 0.06 rad/s for 5 consecutive steps) and is truncated at ``max_steps``
+(default 450 = 15 s). Reward per step: ``-(e_xy + 0.5 m/rad · |e_θ|)`` of the true pose after the step.
+Headings are integrated continuously in :class:`SegwayState` and wrapped to (-π, π] in every output.
+
 Parameter sources (:class:`SegwayParams`): wheel separation 0.54 m (Segway RMP 200 spec); top speed
 about 3.6 m/s (RMP spec, 8 mph) — indoor positioning uses far less, so commands are bounded to
 v ∈ [-0.5, 1.0] m/s and ω ∈ [-1.5, 1.5] rad/s; encoders sampled at 30 Hz (the source). Lags,
@@ -198,9 +204,10 @@ def positioning_reward(pose: torch.Tensor, goal: torch.Tensor, c: SegwayConstant
     >>> positioning_reward(torch.zeros(3), torch.tensor([3.0, 4.0, 1.0]), c).item()
     -5.5
     """
-    dx, dy = goal[..., 0] - pose[..., 0], goal[..., 1] - pose[..., 1]
+    err = goal - pose
+    dx, dy = err[..., 0], err[..., 1]
     e_xy = torch.addcmul(dx * dx, dy, dy).sqrt()  # (hypot is several times slower on CPU)
-    e_theta = wrap_angle_lazy(goal[..., 2] - pose[..., 2]).abs()
+    e_theta = wrap_angle_lazy(err[..., 2]).abs()
     return torch.add(e_xy, e_theta, alpha=c.heading_weight).neg()
 
 

@@ -146,7 +146,7 @@ def fmt(rate: float) -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--batch", type=int, nargs="+", default=[1, 64, 1024, 8192])
-    ap.add_argument("--steps", type=int, default=100, help="steps per rollout")
+    ap.add_argument("--steps", type=int, default=200, help="steps per rollout (a demonstration takes ~160)")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument(
         "--gym-max-batch", type=int, default=1024, help="skip gymnasium above this batch (too slow)"
