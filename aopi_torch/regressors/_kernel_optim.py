@@ -34,7 +34,7 @@ def minimize_bfgs(
     max_iter: int = 100,
     tol: float = 1e-4,
     max_step: float = 2.0,
-    max_backtracks: int = 12,
+    max_backtracks: int = 6,
 ) -> MinimizeResult:
     """Minimise ``Q`` independent smooth objectives over boxes ``[lower, upper]``.
 
@@ -43,7 +43,7 @@ def minimize_bfgs(
             are ignored (the objective may skip computing them).
         x0, lower, upper: ``[Q, D]``.
         tol: a problem stops when its projected gradient satisfies ``max|g| <= tol * |f|``, when an
-            iteration lowers ``f`` by less than ``1e-12 |f|`` (relative), or when no step along its
+            iteration lowers ``f`` by less than ``1e-10 |f|`` (relative), or when no step along its
             search direction lowers ``f``.
         max_step: the largest change of any coordinate in one iteration.
 
@@ -81,6 +81,7 @@ def minimize_bfgs(
         scaled &= ~uphill
         biggest = step_dir.abs().amax(-1).clamp_min(tiny)
         step_dir = step_dir * (max_step / biggest).clamp(max=1.0)[:, None]
+        slope = (step_dir * g).sum(-1)
 
         alpha = torch.ones(q, dtype=dt)
         searching = ~done
@@ -95,12 +96,17 @@ def minimize_bfgs(
             f_new = torch.where(ok, ft, f_new)
             g_new = torch.where(ok[:, None], gt, g_new)
             searching = searching & ~ok
+            alpha = torch.where(searching, alpha * 0.25, alpha)
+            # a step whose predicted decrease is below the stall threshold cannot be told from noise
+            hopeless = searching & (alpha * slope.abs() <= 1e-10 * f.abs())
+            converged |= hopeless
+            done |= hopeless
+            searching &= ~hopeless
             if not bool(searching.any()):
                 break
-            alpha = torch.where(searching, alpha * 0.25, alpha)
         # no acceptable step: the objective cannot be lowered along this direction at float precision
         done |= searching
-        stalled = ~done & (f - f_new <= 1e-12 * f.abs())
+        stalled = ~done & (f - f_new <= 1e-10 * f.abs())
         converged |= stalled
         done |= stalled
 

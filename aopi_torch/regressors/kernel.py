@@ -290,14 +290,14 @@ class KernelRegressor:
         active: torch.Tensor | None = None,
         layout: Layout | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """LOO loss ``[E, P]`` and gradient ``[E, P, 3]`` (y already centred; ``active [E, P]`` optional)."""
+        """LOO loss ``[E, P]`` and gradient ``[E, P, 3]``, float64 (y centred; ``active [E, P]`` optional)."""
         yhat, jac = loo_terms(
             x, y, n, log_s, qidx, native=native, threads=self._threads(), active=active, layout=layout
         )
-        yhat, jac = yhat.to(x.dtype), jac.to(x.dtype)
-        target = y.gather(1, qidx.clamp_min(0)[..., None].expand(-1, -1, 2))
+        # residuals and sums in float64: the line search compares losses that differ in the 8th digit
+        target = y.gather(1, qidx.clamp_min(0)[..., None].expand(-1, -1, 2)).double()
         row_ok = (qidx >= 0) & (n[:, None] >= 2)
-        return _loss_and_grad(yhat, jac, target, row_ok, log_s.shape[1])
+        return _loss_and_grad(yhat.double(), jac.double(), target, row_ok, log_s.shape[1])
 
     def _query_rows(self, n: torch.Tensor, max_rows: int, limit: int | None) -> torch.Tensor:
         """``qidx [E, M]``: all valid rows, or a uniform sample of ``limit`` of them where there are more."""
@@ -361,7 +361,7 @@ class KernelRegressor:
         layouts: dict[tuple[int, ...], Layout] = {}  # sorted centres, by sort input per experiment
 
         def objective(theta: torch.Tensor, active: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-            log_s = theta.view(e, p, 3)
+            log_s = theta.view(e, p, 3).to(dt)
             groups = active.view(e, p)
             want = groups.any(1)
             layout = None
@@ -375,8 +375,8 @@ class KernelRegressor:
                 f, g = self._loo(x, yc, n, log_s, qidx, native, groups, layout)
             else:
                 sel = want.nonzero().squeeze(1)
-                f = torch.zeros(e, p, dtype=dt)
-                g = torch.zeros(e, p, 3, dtype=dt)
+                f = torch.zeros(e, p, dtype=torch.float64)
+                g = torch.zeros(e, p, 3, dtype=torch.float64)
                 lay = None if layout is None else Layout(*(t[sel] for t in layout))
                 fs, gs = self._loo(x[sel], yc[sel], n[sel], log_s[sel], qidx[sel], native, groups[sel], lay)
                 f[sel], g[sel] = fs, gs
@@ -385,21 +385,21 @@ class KernelRegressor:
         self._fit_threads = torch.get_num_threads()
         try:
             with _torch_threads(1) if native else contextlib.nullcontext():
-                res = minimize_bfgs(
+                res = minimize_bfgs(  # the optimiser's own arithmetic in float64
                     objective,
-                    theta0.reshape(e * p, 3),
-                    lo.reshape(e * p, 3),
-                    hi.reshape(e * p, 3),
+                    theta0.reshape(e * p, 3).double(),
+                    lo.reshape(e * p, 3).double(),
+                    hi.reshape(e * p, 3).double(),
                     max_iter=self.max_iter,
                     tol=self.tol,
                 )
         finally:
             self._fit_threads = None
-        self._log_s = res.x.view(e, p, 3).clone()
+        self._log_s = res.x.view(e, p, 3).to(dt)
         self._x, self._y, self._len = x, y, n
         self._batched = bool(batched)
         self._centres = None
-        per_exp = res.f.view(e, p).mean(1)
+        per_exp = res.f.view(e, p).mean(1).to(dt)
         per_exp = torch.where(n >= 2, per_exp, torch.full((), float("nan"), dtype=dt))
         loocv: float | torch.Tensor = per_exp if self._batched else float(per_exp[0])
         return FitReport(
@@ -484,7 +484,7 @@ class KernelRegressor:
         yc = torch.where(valid[..., None], y - ymean, torch.zeros((), dtype=x.dtype))
         qidx = self._query_rows(n, x.shape[1], max_queries)
         f, _ = self._loo(x, yc, n, self._log_s.to(x.dtype), qidx, self._use_native(x.dtype))
-        per_exp = torch.where(n >= 2, f.mean(1), torch.full((), float("nan"), dtype=x.dtype))
+        per_exp = torch.where(n >= 2, f.mean(1).to(x.dtype), torch.full((), float("nan"), dtype=x.dtype))
         return per_exp if bool(batched) else float(per_exp[0])
 
     def state_dict(self) -> dict[str, Any]:
