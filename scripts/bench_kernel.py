@@ -109,9 +109,10 @@ def bench_fit(ns: list[int], skip_statsmodels: set[int]) -> dict[str, bool]:
         print(f"  statsmodels cv_ls (both outputs) {t_sm:.1f} s; h = {fmt(h)} -> Σ⁻¹ = 1/(2h²) = {fmt(s_sm)}")
         print(f"  statsmodels LOO-MSE (v, ω; mean): {fmt(mse_sm)} {mse_sm.mean():.6f}")
         print(f"  => N={n} per-output fit {speedup:.0f}x faster than statsmodels (median; {t_sm / b_per:.0f}x "
-              f"best-of-7); LOO-MSE ratio ours/statsmodels = {ratio:.7f} (per output {fmt(mse_per / mse_sm, 7)})")
+              f"best-of-7); LOO-MSE ratio ours/statsmodels = {ratio:.9f} (per output {fmt(mse_per / mse_sm, 9)})")
         if n == 900:
-            ok["fit N=900 >= 1000x faster than statsmodels"] = speedup >= 1000
+            ok["fit N=900 >= 1000x faster than statsmodels (median of 7)"] = speedup >= 1000
+            ok["fit N=900 >= 1000x faster than statsmodels (best of 7)"] = t_sm / b_per >= 1000
             ok["LOO-MSE N=900 <= 1.0x statsmodels"] = ratio <= 1.0
     return ok
 
