@@ -65,7 +65,8 @@ def study(args: argparse.Namespace, offset: int = 0) -> dict[str, object]:
     before = evaluate(before_ro, goals)
 
     teacher = ScriptedTeacher(demonstrator=demonstrator, error_rate=args.error_rate,
-                              seed=args.advisor_seed + offset, bounds=params, max_advice=args.max_advice)
+                              seed=args.advisor_seed + offset, bounds=params, max_advice=args.max_advice,
+                              max_segment_fraction=args.max_segment_fraction)
     advice = teacher.advise(before_ro, run=1)
     K = advice.batch_size[0]
     advised = len({(int(e), int(b)) for e, b in zip(advice["exp"], advice["goal_idx"])})
@@ -109,7 +110,9 @@ def main(argv: list[str] | None = None) -> list[dict[str, object]]:
     ap.add_argument("--demos", type=int, default=9, help="number of demonstrations (source: 9)")
     ap.add_argument("--executions", type=int, default=100)
     ap.add_argument("--error-rate", type=float, default=0.0, help="advisor's human error rate")
-    ap.add_argument("--max-advice", type=int, default=1, help="advice per execution at most")
+    ap.add_argument("--max-advice", type=int, default=3, help="advice per execution at most")
+    ap.add_argument("--max-segment-fraction", type=float, default=0.25,
+                    help="longest segment the advisor marks, as a fraction of the execution")
     ap.add_argument("--max-steps", type=int, default=450)
     args = ap.parse_args(argv)
     results = [study(args, offset=10 * i) for i in range(args.repeats)]

@@ -20,7 +20,10 @@ is scored the same way against the good controller for the pose actually reached
 for executions that ended outside the success region of their goal. The best candidate is given when
 its gain is at least ``min_gain`` (absolute) and at least ``min_relative_gain`` of the execution's
 total squared error; otherwise the execution gets no advice. With ``max_advice > 1`` the next best
-candidates whose segments do not overlap the chosen ones follow (gains of disjoint segments add up).
+candidates whose segments do not overlap the chosen ones follow (gains of disjoint segments add up);
+segments longer than ``max_segment_fraction`` of the execution are not candidates. The defaults (up to
+3 advice of at most a quarter of the execution each) are what a human marks on the path: problem
+segments, not the whole run; in ``scripts/advisor_study.py`` they beat one long segment per execution.
 With ``advise_successes=False`` executions that ended within the success region get none. It never
 hands the learner actions.
 
@@ -89,8 +92,8 @@ class ScriptedTeacher:
     ...     "goal": torch.tensor([5.0, 0.0, 0.0]).expand(1, 1, T, 3),
     ...     "valid": torch.ones(1, 1, T, dtype=torch.bool)}, batch_size=[1, 1, T])
     >>> adv = ScriptedTeacher(demonstrator=Go(), seed=0).advise(ro, run=0)
-    >>> adv["operator"].tolist(), adv["start"].tolist(), adv["stop"].tolist()  # no turning, whole path
-    ([1], [0], [30])
+    >>> adv["operator"].tolist(), adv["start"].tolist(), adv["stop"].tolist()  # no turning, 3 segments
+    ([1, 1, 1], [3, 18, 11], [11, 26, 18])
     """
 
     def __init__(
@@ -110,8 +113,9 @@ class ScriptedTeacher:
         success_theta_rad: float = math.pi / 2,
         advise_successes: bool = True,
         settle_radius_m: float | None = 0.25,
-        max_advice: int = 1,
+        max_advice: int = 3,
         residual_weight: float = 0.0,
+        max_segment_fraction: float = 0.25,
         log: AdviceLog | None = None,
     ) -> None:
         if not 0.0 <= error_rate <= 1.0:
@@ -131,6 +135,7 @@ class ScriptedTeacher:
         self.settle_radius_m = settle_radius_m
         self.max_advice = int(max_advice)
         self.residual_weight = float(residual_weight)
+        self.max_segment_fraction = float(max_segment_fraction)
         self.log = log
         self.generator = torch.Generator().manual_seed(int(seed))
         # the (operator, param) choices, in operator order
@@ -202,7 +207,7 @@ class ScriptedTeacher:
         S = start.shape[-1]
         t = torch.arange(T)
         seg = (t >= start[..., None]) & (t < stop[..., None]) & valid[:, :, None]  # [E, B, S, T]
-        seg_ok = stop > start
+        seg_ok = (stop > start) & (stop - start <= torch.ceil(self.max_segment_fraction * length)[..., None])
         K = E * B * S
 
         def rep(x: torch.Tensor) -> torch.Tensor:  # [E, B, T, ...] → [E·B·S, T, ...]

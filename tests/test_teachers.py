@@ -60,7 +60,7 @@ def test_advisor_finds_the_segment_that_drove_too_slowly():
     act = ideal.clone()
     act[20:, 0] = ideal[20:, 0] - 0.2  # the second half drove 0.2 m/s too slowly (= Δv of op 5 here)
     ro["action"] = act[None, None]
-    adv = advisor().advise(ro, run=0)
+    adv = advisor(max_advice=1, max_segment_fraction=1.0).advise(ro, run=0)
     assert adv["operator"].tolist() == [5] and adv["param"].tolist() == [1]  # smooth transl. speed, inc
     assert (adv["start"].item(), adv["stop"].item()) == (20, 40)
 
@@ -75,19 +75,23 @@ def test_advisor_resets_the_goal_when_the_path_suits_the_pose_reached():
     ro = execution(torch.zeros(40, 2), goal=(0.5, 2.5, math.pi))
     fp = final_pose_of(ro)[:, :, None].expand(1, 1, 40, 3)
     ro["action"] = ProportionalController().ideal_action(ro["pose"], fp)  # good for where it ended
-    adv = advisor().advise(ro, run=0)
+    adv = advisor(max_advice=1, max_segment_fraction=1.0).advise(ro, run=0)
     assert adv["operator"].tolist() == [0] and (adv["start"].item(), adv["stop"].item()) == (0, 40)
+    # by default: up to three disjoint quarter-length segments, all reset-goal
+    adv = advisor().advise(ro, run=0)
+    assert adv["operator"].tolist() == [0, 0, 0]
+    assert bool(((adv["stop"] - adv["start"]) == 10).all()) and len(set(adv["start"].tolist())) == 3
 
 
 def test_advice_is_batched_over_executions():
     ro = synthetic_rollout(E=2, B=3, T=24, lengths=[[24, 17, 9], [24, 20, 13]], seed=5)
     adv = advisor().advise(ro, run=0)
     assert adv.batch_size[0] >= 4
-    for k in range(adv.batch_size[0]):
-        e, b = int(adv["exp"][k]), int(adv["goal_idx"][k])
+    fields = ("operator", "param", "start", "stop")
+    for e, b in {(int(e), int(b)) for e, b in zip(adv["exp"], adv["goal_idx"])}:
+        rows = (adv["exp"] == e) & (adv["goal_idx"] == b)
         one = advisor().advise(ro[e:e + 1, b:b + 1], run=0)
-        assert [one[f].item() for f in ("operator", "param", "start", "stop")] == [
-            adv[f][k].item() for f in ("operator", "param", "start", "stop")]
+        assert [one[f].tolist() for f in fields] == [adv[f][rows].tolist() for f in fields]
 
 
 def test_error_rate_names_wrong_operators_reproducibly():
