@@ -109,36 +109,38 @@ def rollout_from_state(
         # time-major buffers: every per-step write is one contiguous copy; the output views them
         poses_buf = torch.empty((t_max + 1, *batch, 2, 3))  # row t+1: after step t
         obs_buf = torch.empty((t_max + 1, *batch, 3))
-        act_buf = torch.empty((t_max, *batch, 2))
-        vel_buf = torch.empty((t_max, *batch, 2))
+        av_buf = torch.empty((t_max, *batch, 4))  # the policy's action (clipped afterwards), velocity
         term_buf = torch.empty((t_max, *batch), dtype=torch.bool)
+        theta_buf = torch.empty((t_max, *batch, 2))  # headings again, densely: a cheap range check later
         noise = torch.empty((*batch, NOISE_DIM))
         ended = torch.zeros(batch, dtype=torch.bool)
-        theta_buf = torch.empty((t_max, *batch, 2))  # headings again, densely: a cheap range check later
-        rows = tuple(zip(act_buf, vel_buf, poses_buf[1:], obs_buf[1:], term_buf, theta_buf))  # views, once
+        rows = tuple(zip(av_buf, poses_buf[1:], obs_buf[1:], term_buf, theta_buf))  # per-step views, once
         with inference:
             state = initial_state(goals, torch.randn((*batch, INIT_NOISE_DIM), generator=generator), c)
             obs = positioning_features(state.odom, goals)
             poses_buf[0] = state.poses
             obs_buf[0] = obs
         n = 0
-        for t, (act_t, vel_t, poses_t, obs_t, term_t, theta_t) in enumerate(rows):
+        for t, (av_t, poses_t, obs_t, term_t, theta_t) in enumerate(rows):
             action = act_fn(obs, state, t)
             with inference:
-                action = torch.clamp(action.to(torch.float32), c.act_low, c.act_high)
+                if action.dtype != torch.float32:
+                    action = action.to(torch.float32)
                 noise.normal_(generator=generator)
-                state, obs, term = segway_step(state, action, noise, c, clip=False)
-                act_t.copy_(action)
-                vel_t.copy_(state.vel)
+                state, obs, term = segway_step(state, action, noise, c)
+                torch.cat([action.expand_as(state.vel), state.vel], dim=-1, out=av_t)
                 poses_t.copy_(state.poses)
                 obs_t.copy_(obs)
                 term_t.copy_(term)
                 theta_t.copy_(state.poses[..., 2])
-                ended |= term
                 n = t + 1
-                if t % 4 == 3 and bool(ended.all()):
-                    break
-        bufs = (poses_buf[: n + 1], obs_buf[: n + 1], act_buf[:n], vel_buf[:n], term_buf[:n], theta_buf[:n])
+                if t % 4 == 3:
+                    ended |= term_buf[t - 3 : n].any(0)
+                    if bool(ended.all()):
+                        break
+        act, vel = av_buf[:n, ..., :2], av_buf[:n, ..., 2:]
+        act.clamp_(c.act_low, c.act_high)  # the command executed (segway_step clipped it the same way)
+        bufs = (poses_buf[: n + 1], obs_buf[: n + 1], act, vel, term_buf[:n], theta_buf[:n])
         return _assemble(*bufs, goals, c, batch, time_limit=n == t_max)
 
 
