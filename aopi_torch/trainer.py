@@ -461,7 +461,8 @@ class Trainer:
         n_src = len(Source)
         n_ops = len(self.operators)
 
-        self.dataset = Dataset(E, capacity=max(1024, 1 << (cfg.num_demos * 128).bit_length()))
+        # about 150 steps per execution; the Dataset doubles its capacity if this is short
+        self.dataset = Dataset(E, capacity=160 * (cfg.num_demos + R * B))
         self.regressor = self._make_regressor()
         sizes = torch.zeros(E, R + 1, dtype=torch.int64)
         added = torch.zeros(E, R + 1, n_src, dtype=torch.int64)
@@ -632,7 +633,11 @@ class Trainer:
 
 def save_result(result: TrainResult, out_dir: str | Path) -> Path:
     """Write what ``aopi eval`` needs, no pickled objects: ``config.json``, ``experiments.json``,
-    ``dataset/`` (Dataset memmap + manifest) and ``regressor.pt`` (the regressor's ``state_dict``)."""
+    ``dataset/`` (Dataset memmap + manifest) and ``regressor.pt`` (the regressor's ``state_dict``).
+
+    :func:`load_policy` rebuilds the regressor from ``config.regressor`` (a registry name), so a run
+    trained with a factory instead of a registered name cannot be loaded back by name.
+    """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     result.config.save(out / "config.json")

@@ -132,13 +132,15 @@ def progress_callback(config: Any, *, quiet: bool) -> tuple[Callable[[Any], None
     """A tqdm bar over the practice runs (stderr); returns ``(callback, close)``."""
     from tqdm import tqdm
 
-    bar = tqdm(total=config.max_runs + 1, desc="demonstrations", unit="run", disable=quiet, file=sys.stderr,
-               dynamic_ncols=True)
+    # demonstrations, each practice run, and the final evaluation
+    total = config.max_runs + 1 + (1 if config.max_runs > 0 else 0)
+    bar = tqdm(total=total, desc="demonstrations", unit="run", disable=quiet, file=sys.stderr, dynamic_ncols=True)
     variants = [v for v in config.variants for _ in config.seeds]
     seen: dict[str, float] = {}
 
     def callback(info: Any) -> None:
-        bar.set_description(f"practice run {info.run}/{config.max_runs}")
+        phase = "final evaluation" if info.phase == "final" else f"practice run {info.run}/{config.max_runs}"
+        bar.set_description(phase)
         if info.success_rate is not None:
             for v in config.variants:
                 idx = [i for i, name in enumerate(variants) if name == v and bool(info.active[i])]
