@@ -125,7 +125,9 @@ class SegwayConstants(NamedTuple):
     noise1: torch.Tensor  # [2]
     slip_var_t: torch.Tensor  # [2, 2] |vel| @ slip_var_t = slip variance of the odometry speeds
     stop_thresh: torch.Tensor  # [2]
-    phase: torch.Tensor  # [2] (π/2, 0): sin(θ + phase) = (cos θ, sin θ)
+    phase: torch.Tensor  # [3] (π/2, 0, π/2): sin(θ·(1, 1, 0) + phase) = (cos θ, sin θ, 1)
+    mid_mask: torch.Tensor  # [3] (1, 1, 0)
+    speed_to_rates: torch.Tensor  # [2, 3]: (v, ω) @ it = (v, v, ω)
     one: torch.Tensor  # 0-dim constants
     zero: torch.Tensor
     moving_t: torch.Tensor
@@ -153,7 +155,9 @@ class SegwayConstants(NamedTuple):
             noise1=t(p.speed_noise_frac, p.turn_noise_frac),
             slip_var_t=slip.T.contiguous(),
             stop_thresh=t(p.stopped_speed_mps, p.stopped_turn_radps),
-            phase=t(math.pi / 2, 0.0),
+            phase=t(math.pi / 2, 0.0, math.pi / 2),
+            mid_mask=t(1.0, 1.0, 0.0),
+            speed_to_rates=t([1.0, 1.0, 0.0], [0.0, 0.0, 1.0]),
             one=torch.tensor(1.0),
             zero=torch.tensor(0.0),
             moving_t=torch.tensor(p.moving_speed_mps),
@@ -286,11 +290,11 @@ def segway_step(
     vel_odom = (state.odom_gain * vel.unsqueeze(-2)).sum(-1)
     vel_odom = torch.addcmul(vel_odom, noise[..., 2:4], torch.sqrt(vel_abs @ c.slip_var_t))
     vels = torch.stack([vel, vel_odom], dim=-2)  # [*, 2 (true, odom), 2 (v, ω)]
-    # unicycle, midpoint heading; (cos, sin) as one sin with a phase of (π/2, 0)
-    theta, v, w = state.poses[..., 2], vels[..., 0:1], vels[..., 1]
-    cos_sin = torch.sin(torch.add(theta, w, alpha=0.5 * c.dt_s).unsqueeze(-1) + c.phase)
-    xy = torch.addcmul(state.poses[..., :2], cos_sin, v, value=c.dt_s)
-    poses = torch.cat([xy, torch.add(theta, w, alpha=c.dt_s).unsqueeze(-1)], dim=-1)
+    # unicycle with midpoint heading θm, as one multiply-add for (x, y, θ) of both poses:
+    # (v cos θm, v sin θm, ω)·dt = (v, v, ω) * sin(θm·(1, 1, 0) + (π/2, 0, π/2))·dt
+    th_mid = torch.add(state.poses[..., 2:], vels[..., 1:], alpha=0.5 * c.dt_s)  # [*, 2, 1]
+    trig = torch.sin(torch.addcmul(c.phase, th_mid, c.mid_mask))  # [*, 2, 3]
+    poses = torch.addcmul(state.poses, vels @ c.speed_to_rates, trig, value=c.dt_s)
 
     # (tensor constants: an op with a Python scalar costs an extra conversion kernel)
     still = torch.where((vel_abs < c.stop_thresh).all(-1), state.still + c.one, c.zero)
