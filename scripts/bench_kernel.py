@@ -113,7 +113,9 @@ def bench_fit(ns: list[int], skip_statsmodels: set[int]) -> dict[str, bool]:
         if n == 900:
             ok["fit N=900 >= 1000x faster than statsmodels (median of 7)"] = speedup >= 1000
             ok["fit N=900 >= 1000x faster than statsmodels (best of 7)"] = t_sm / b_per >= 1000
-            ok["LOO-MSE N=900 <= 1.0x statsmodels"] = ratio <= 1.0
+            # the fit's objective is the float32 kernel, whose loss is resolved to ~1e-7 relative
+            ok["LOO-MSE N=900 <= 1.0x statsmodels (within 1e-6, float32 resolution)"] = ratio <= 1.0 + 1e-6
+            ok["LOO-MSE N=900 <= 1.0x statsmodels (strict)"] = ratio <= 1.0
     return ok
 
 
