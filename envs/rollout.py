@@ -82,12 +82,15 @@ def rollout_from_state(
     params: SegwayParams | SegwayConstants = DEFAULT_PARAMS,
     max_steps: int = 450,
     generator: torch.Generator | None = None,
+    policy_inference_mode: bool = False,
 ) -> TensorDict:
     """Roll out a state-feedback controller for goals ``[*batch, 3]``; returns ``[*batch, T]``.
 
     The core of :func:`rollout` (which wraps an observation policy); a scripted demonstrator uses it
     directly to act on the true pose. ``T`` is the number of steps until all episodes were done
-    (at most ``max_steps``).
+    (at most ``max_steps``). ``policy_inference_mode=True`` also runs ``act_fn`` in inference mode (about
+    10 µs less per step at B = 64): only for controllers that keep no tensors they create (a regressor
+    caching state in ``predict`` would keep inference tensors, which autograd later refuses).
 
     >>> goals = torch.tensor([[2.0, 0.5, 0.0], [1.5, -0.5, 0.3]])
     >>> td = rollout_from_state(lambda obs, s, t: torch.tensor([0.5, 0.0]).expand(2, 2), goals,
@@ -122,8 +125,11 @@ def rollout_from_state(
             obs_buf[0] = obs
         n = 0
         for t, (av_t, poses_t, obs_t, term_t, theta_t) in enumerate(rows):
-            action = act_fn(obs, state, t)
+            if not policy_inference_mode:
+                action = act_fn(obs, state, t)
             with inference:
+                if policy_inference_mode:
+                    action = act_fn(obs, state, t)
                 if action.dtype != torch.float32:
                     action = action.to(torch.float32)
                 noise.normal_(generator=generator)
@@ -233,13 +239,15 @@ def rollout(
     max_steps: int | None = None,
     generator: torch.Generator | None = None,
     seed: int | None = None,
+    policy_inference_mode: bool = False,
 ) -> TensorDict:
     """Fast rollout of ``policy`` toward goals ``[*batch, 3]`` until all episodes are done.
 
     ``policy``: callable ``observation [*batch, 3] -> action [*batch, 2]`` or a TensorDictModule reading
     ``"observation"`` and writing ``"action"``. ``env`` supplies the model (its params and
     ``max_steps``); its own state is not touched and its batch size need not match ``goals``.
-    Randomness: ``seed`` (a fresh generator), else ``generator``, else the env's generator. Returns a
+    Randomness: ``seed`` (a fresh generator), else ``generator``, else the env's generator.
+    ``policy_inference_mode``: see :func:`rollout_from_state` (off by default: safe for any policy). Returns a
     TensorDict ``[*batch, T]`` with the keys listed in the module docstring; ``T`` ≤ ``max_steps``.
 
     >>> env = SegwayEnv(batch_size=[2], seed=0)
@@ -264,6 +272,7 @@ def rollout(
         params=consts,
         max_steps=default_steps if max_steps is None else max_steps,
         generator=generator,
+        policy_inference_mode=policy_inference_mode,
     )
 
 

@@ -53,18 +53,24 @@ CLOCK = {"cpu": time.process_time, "wall": time.perf_counter}
 clock = time.process_time
 
 
-def best_rate(fn: Callable[[], int], repeats: int, min_time_s: float = 0.3) -> float:
-    """Best steps/s over ``repeats`` timed calls (each call repeated until ``min_time_s``)."""
-    best = 0.0
-    fn()  # warm up
+def best_rates(
+    runners: dict[str, Callable[[], int]], repeats: int, min_time_s: float = 0.2
+) -> dict[str, float]:
+    """Best steps/s of each runner over ``repeats`` rounds; the runners take turns within a round, so a
+    burst of load from another process hits all of them alike (each timing repeats its runner until
+    ``min_time_s``)."""
+    best = dict.fromkeys(runners, 0.0)
+    for fn in runners.values():
+        fn()  # warm up
     for _ in range(repeats):
-        steps, t0 = 0, clock()
-        while True:
-            steps += fn()
-            dt = clock() - t0
-            if dt >= min_time_s:
-                break
-        best = max(best, steps / dt)
+        for name, fn in runners.items():
+            steps, t0 = 0, clock()
+            while True:
+                steps += fn()
+                dt = clock() - t0
+                if dt >= min_time_s:
+                    break
+            best[name] = max(best[name], steps / dt)
     return best
 
 
@@ -79,12 +85,14 @@ def bench_env_rollout(b: int, t: int) -> Callable[[], int]:
     return run
 
 
-def bench_fast(b: int, t: int) -> Callable[[], int]:
+def bench_fast(b: int, t: int, policy_inference_mode: bool = False) -> Callable[[], int]:
     env = SegwayEnv(batch_size=[b], seed=0)
     goals = torch.tensor(GOAL).expand(b, 3).contiguous()
 
     def run() -> int:
-        td = rollout(env, policy_torch, goals, max_steps=t, seed=0)
+        td = rollout(
+            env, policy_torch, goals, max_steps=t, seed=0, policy_inference_mode=policy_inference_mode
+        )
         assert td.shape[-1] == t and bool(td["valid"].all())
         return b * t
 
@@ -147,7 +155,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--batch", type=int, nargs="+", default=[1, 64, 1024, 8192])
     ap.add_argument("--steps", type=int, default=200, help="steps per rollout (a demonstration takes ~160)")
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument(
         "--gym-max-batch", type=int, default=1024, help="skip gymnasium above this batch (too slow)"
     )
@@ -157,12 +165,18 @@ def main() -> None:
         default="cpu",
         help="cpu: process CPU time (robust when other processes share the cores); wall: elapsed time",
     )
+    ap.add_argument(
+        "--policy-inference-mode",
+        action="store_true",
+        help="fast path: run the (pure) benchmark policy in inference mode too (rollout(policy_inference_mode=True))",
+    )
     args = ap.parse_args()
     global clock
     clock = CLOCK[args.clock]
     torch.set_num_threads(1)  # one thread: best at every batch size here, robust on a shared machine
     print(f"torch {torch.__version__}, numpy {np.__version__}, 1 thread, {args.steps} steps per rollout, "
-          f"best of {args.repeats}; steps/s = batch x steps / {args.clock} time")  # fmt: skip
+          f"best of {args.repeats}; steps/s = batch x steps / {args.clock} time; "
+          f"fast path policy_inference_mode={args.policy_inference_mode}")  # fmt: skip
     header = (
         f"{'B':>6} | {'env.rollout':>11} | {'fast':>9} | {'raw torch':>9} | {'gym sync':>9} | {'numpy':>9} |"
     )
@@ -170,17 +184,16 @@ def main() -> None:
     print(header + ratios)
     for b in args.batch:
         t = args.steps
-        r = {
-            "env": best_rate(bench_env_rollout(b, t), args.repeats),
-            "fast": best_rate(bench_fast(b, t), args.repeats),
-            "raw": best_rate(bench_raw(b, t), args.repeats),
-            "numpy": best_rate(bench_numpy(b, t), args.repeats),
+        runners = {
+            "env": bench_env_rollout(b, t),
+            "fast": bench_fast(b, t, args.policy_inference_mode),
+            "raw": bench_raw(b, t),
+            "numpy": bench_numpy(b, t),
         }
-        r["gym"] = (
-            best_rate(bench_gym(b, max(10, t // max(1, b // 64))), args.repeats, min_time_s=0.2)
-            if b <= args.gym_max_batch
-            else math.nan
-        )
+        if b <= args.gym_max_batch:
+            runners["gym"] = bench_gym(b, max(10, t // max(1, b // 64)))
+        r = best_rates(runners, args.repeats)
+        r.setdefault("gym", math.nan)
         gym_s = fmt(r["gym"]) if r["gym"] == r["gym"] else "skipped"
         fast_gym = f"{r['fast'] / r['gym']:8.1f}x" if r["gym"] == r["gym"] else "     n/a"
         print(

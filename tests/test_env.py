@@ -209,6 +209,12 @@ def test_same_seed_same_rollout_env_and_fast():
     r2 = rollout(env, go_to_goal, goals, generator=torch.Generator().manual_seed(11))
     r3 = rollout(env, go_to_goal, goals, seed=12)
     assert (r1 == r2).all() and not torch.equal(r1["pose"][..., :5, :], r3["pose"][..., :5, :])
+    r4 = rollout(env, go_to_goal, goals, seed=11, policy_inference_mode=True)
+    assert (r1 == r4).all()
+    # outputs are ordinary tensors (not inference tensors): usable with autograd afterwards
+    w = torch.ones(3, requires_grad=True)
+    (r1["observation"] * w).sum().backward()
+    assert not r4["observation"].is_inference() and w.grad is not None
 
 
 def test_env_rollout_and_fast_rollout_share_the_dynamics():
