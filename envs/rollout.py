@@ -112,7 +112,7 @@ def rollout_from_state(
         # time-major buffers: every per-step write is one contiguous copy; the output views them
         poses_buf = torch.empty((t_max + 1, *batch, 2, 3))  # row t+1: after step t
         obs_buf = torch.empty((t_max + 1, *batch, 3))
-        av_buf = torch.empty((t_max, *batch, 4))  # the policy's action (clipped afterwards), velocity
+        av_buf = torch.empty((t_max, *batch, 4))  # action (clipped), velocity
         term_buf = torch.empty((t_max, *batch), dtype=torch.bool)
         theta_buf = torch.empty((t_max, *batch, 2))  # headings again, densely: a cheap range check later
         noise = torch.empty((*batch, NOISE_DIM))
@@ -130,10 +130,9 @@ def rollout_from_state(
             with inference:
                 if policy_inference_mode:
                     action = act_fn(obs, state, t)
-                if action.dtype != torch.float32:
-                    action = action.to(torch.float32)
+                action = torch.clamp(action.to(torch.float32), c.act_low, c.act_high)  # the executed command
                 noise.normal_(generator=generator)
-                state, obs, term = segway_step(state, action, noise, c)
+                state, obs, term = segway_step(state, action, noise, c, clip=False)
                 torch.cat([action.expand_as(state.vel), state.vel], dim=-1, out=av_t)
                 poses_t.copy_(state.poses)
                 obs_t.copy_(obs)
@@ -145,7 +144,6 @@ def rollout_from_state(
                     if bool(ended.all()):
                         break
         act, vel = av_buf[:n, ..., :2], av_buf[:n, ..., 2:]
-        act.clamp_(c.act_low, c.act_high)  # the command executed (segway_step clipped it the same way)
         bufs = (poses_buf[: n + 1], obs_buf[: n + 1], act, vel, term_buf[:n], theta_buf[:n])
         return _assemble(*bufs, goals, c, batch, time_limit=n == t_max)
 
