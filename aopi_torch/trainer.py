@@ -11,11 +11,18 @@ teacher gives:
 
 - *feedback* (``fb``; ``fb_h`` after its first ``fb_h_demo_runs`` rounds): the learner executes the practice
   goal, the teacher advises (advice-operators over segments), F3MRP turns the advice into corrected points
-  (``Source.CORRECTION``); only the executions that get feedback are shown to the teacher;
+  (``Source.CORRECTION``); only the experiments that get feedback are rolled out and shown to the teacher;
 - *more demonstration* (``m_demo``; ``fb_h`` for its first rounds): the teacher demonstrates the practice
-  goal and the whole demonstration joins D (``Source.MORE_DEMO``);
-- nothing, once ``R_e`` rounds are done (or the test score has plateaued): the experiment stops adding data
-  and is no longer evaluated; its final scores are those of its last evaluation.
+  goal and the whole demonstration joins D (``Source.MORE_DEMO``; the learner's own execution would add
+  nothing, so it is skipped);
+- nothing, once ``R_e`` rounds are done (or the test score has plateaued, ``plateau_patience``): the
+  experiment stops adding data and drops out of the intermediate evaluations.
+
+Intermediate policies are evaluated on the test set (``[E, N]`` in one rollout) after the demonstrations and
+every ``eval_every`` rounds; after the last round one batched evaluation scores every experiment's final
+policy (Table 2, Fig. 4), each after its own number of practice runs. A finished experiment's D is frozen;
+when others change, the batched fit re-derives it from the same D (warm-started, so it stays at its optimum;
+with the kernel's sampled LOO for large D, Σ⁻¹ may move within the sampling noise).
 
 Within a seed, all variants share the demonstration set, the practice goals (in the same order) and the test
 set; the demonstrations of a practice goal are given once per seed and shared by ``m_demo`` and ``fb_h``.
