@@ -88,13 +88,14 @@ def bench_fit(ns: list[int], skip_statsmodels: set[int]) -> dict[str, bool]:
     for n in ns:
         obs, act = data(n)
         KernelRegressor(per_output=True).fit(obs, act)  # warm caches
-        t_per, b_per, reg_per = time_it(partial(_fit, obs, act, True), 7)
-        t_sh, b_sh, reg_sh = time_it(partial(_fit, obs, act, False), 7)
+        t_per, b_per, (reg_per, rep_per) = time_it(partial(_fit_report, obs, act, True), 7)
+        t_sh, b_sh, (reg_sh, rep_sh) = time_it(partial(_fit_report, obs, act, False), 7)
         s_per = reg_per.inv_bandwidth
         s_sh = reg_sh.inv_bandwidth.expand(2, 3)
         mse_per, mse_sh = loo_mse(obs, act, s_per), loo_mse(obs, act, s_sh)
         print(f"fit N={n}: ours per-output {t_per * 1e3:.1f} ms (best {b_per * 1e3:.1f}), "
               f"shared {t_sh * 1e3:.1f} ms (best {b_sh * 1e3:.1f}) (median of 7)")
+        print(f"  objective evaluations (load-independent): per-output {_evals(rep_per)}; shared {_evals(rep_sh)}")
         print(f"  ours per-output Σ⁻¹ = {fmt(s_per)}; shared Σ⁻¹ = {fmt(reg_sh.inv_bandwidth)}")
         print(f"  LOO-MSE (v, ω; mean): per-output {fmt(mse_per)} {mse_per.mean():.6f}; "
               f"shared {fmt(mse_sh)} {mse_sh.mean():.6f}  (shared/per-output {mse_sh.mean() / mse_per.mean():.2f}x)")
@@ -113,10 +114,20 @@ def bench_fit(ns: list[int], skip_statsmodels: set[int]) -> dict[str, bool]:
         if n == 900:
             ok["fit N=900 >= 1000x faster than statsmodels (median of 7)"] = speedup >= 1000
             ok["fit N=900 >= 1000x faster than statsmodels (best of 7)"] = t_sm / b_per >= 1000
-            # the fit's objective is the float32 kernel, whose loss is resolved to ~1e-7 relative
-            ok["LOO-MSE N=900 <= 1.0x statsmodels (within 1e-6, float32 resolution)"] = ratio <= 1.0 + 1e-6
+            # the fit ends with a float64 Newton polish, so the comparison is resolved to ~1e-12
             ok["LOO-MSE N=900 <= 1.0x statsmodels (strict)"] = ratio <= 1.0
     return ok
+
+
+def _fit_report(obs: torch.Tensor, act: torch.Tensor, per_output: bool) -> tuple[KernelRegressor, Any]:
+    reg = KernelRegressor(per_output=per_output)
+    return reg, reg.fit(obs, act)
+
+
+def _evals(report: Any) -> str:
+    x = report.extra
+    return (f"{x['evaluations']} full-data ({x['float64_evaluations']} of them float64) + "
+            f"{x['prefit_evaluations']} on a subsample; {report.iterations} Newton iterations")
 
 
 def _fit(obs: torch.Tensor, act: torch.Tensor, per_output: bool) -> KernelRegressor:

@@ -147,6 +147,61 @@ def test_native_kernel_matches_torch_path(per_output: bool) -> None:
     torch.testing.assert_close(out_nat.double(), out_ref, atol=2e-5, rtol=1e-4)
 
 
+@pytest.mark.parametrize("per_output", [False, True])
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_native_loo_hessian_matches_finite_differences_of_the_jacobian(per_output: bool, dtype: torch.dtype) -> None:
+    obs, act = _data(600, seed=21, e=2)  # three centre blocks, two experiments of different length
+    n = torch.tensor([600, 430])
+    p = 2 if per_output else 1
+    log_s = torch.tensor([[[1.0, 2.0, -1.0], [2.5, 2.2, 0.3]], [[0.2, 3.0, 0.5], [1.8, 0.4, -0.6]]])[:, :p]
+    x, y = obs.double(), act.double()
+    qidx = torch.tensor([[0, 7, 255, 256, 599, -1], [429, 3, 300, 256, -1, -1]])
+    xd = x.gather(1, qidx.clamp_min(0)[..., None].expand(-1, -1, 3))
+    lay = native_mod.sorted_layout(x, y, n, torch.tensor([0, 1]), dtype)
+    sq = torch.where(qidx >= 0, lay.rank.gather(1, qidx.clamp_min(0)), -1)
+    yhat, jac, hess = native_mod.nw_loo_hess(sq, lay.xt, lay.yt, n, log_s.double().exp(), threads=2)
+    assert hess is not None and yhat.dtype == dtype and xd.shape == (2, 6, 3)
+    y_ref, j_ref = loo_terms(x, y, n, log_s.double(), qidx, native=False)
+    h = 1e-5
+    cols = []
+    for d in range(3):
+        step = torch.zeros(2, p, 3, dtype=torch.float64)
+        step[..., d] = h
+        jp = loo_terms(x, y, n, log_s.double() + step, qidx, native=False)[1]
+        jm = loo_terms(x, y, n, log_s.double() - step, qidx, native=False)[1]
+        cols.append((jp - jm) / (2 * h))  # d jac[..., a] / d log s_d
+    full = torch.stack(cols, dim=-1)  # [E, M, 2, 3, 3]
+    pairs = [(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)]
+    h_ref = torch.stack([full[..., a, b] for a, b in pairs], dim=-1)
+    ok = qidx >= 0
+    tol = {"atol": 1e-7, "rtol": 1e-6} if dtype == torch.float64 else {"atol": 1e-4, "rtol": 1e-3}
+    torch.testing.assert_close(yhat[ok].double(), y_ref[ok], atol=1e-12 if dtype == torch.float64 else 2e-5, rtol=1e-4)
+    torch.testing.assert_close(jac[ok].double(), j_ref[ok], atol=1e-12 if dtype == torch.float64 else 2e-5, rtol=1e-4)
+    torch.testing.assert_close(hess[ok].double(), h_ref[ok], **tol)
+    assert h_ref[ok].abs().max() > 0.1  # real curvature, not a flat spot
+    assert (hess[~ok] == 0).all()
+
+
+@pytest.mark.parametrize("per_output", [False, True])
+def test_native_fit_reaches_the_float64_optimum(per_output: bool) -> None:
+    # the float32 Newton phase is polished in float64: the exact (torch, float64) LOO gradient at the
+    # fitted Σ⁻¹ vanishes, except along an input pushed to its lower bound, whose slope points outwards
+    obs, act = _data(600, seed=22)  # > 2 x 256 rows: the cold fit starts from a subsample's fit
+    reg = KernelRegressor(per_output=per_output)
+    report = reg.fit(obs, act)
+    assert report.extra["float64_polish"] and report.extra["prefit_evaluations"] > 0
+    assert report.extra["converged"].all()
+    p = 2 if per_output else 1
+    log_s = reg._log_s.double()
+    f, g = reg._loo(obs.double()[None], act.double()[None] - act.double().mean(0), torch.tensor([600]), log_s,
+                    torch.arange(600)[None], False)
+    var = obs.double().var(0, unbiased=False)
+    at_low = log_s[0] <= torch.log(1e-12 / var) + 1e-6
+    assert (g[0].abs() <= 1e-7 * f[0][:, None]).logical_or(at_low & (g[0] > 0)).all(), (g, f, at_low)
+    assert float(f.mean()) == pytest.approx(report.loocv_mse, rel=1e-7)  # the report is float32
+    assert log_s.shape == (1, p, 3)
+
+
 def test_pruned_native_loo_matches_torch_at_large_inverse_bandwidth() -> None:
     # large Σ⁻¹: most centre blocks are skipped by the bounding-box test, the answer must not change
     obs, act = _data(2000, seed=18)

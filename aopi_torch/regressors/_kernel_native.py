@@ -30,7 +30,7 @@ from typing import NamedTuple
 
 import torch
 
-__all__ = ["SOURCE", "Layout", "library", "nw_loo", "nw_predict", "sorted_layout"]
+__all__ = ["SOURCE", "Layout", "library", "nw_loo", "nw_loo_hess", "nw_predict", "sorted_layout"]
 
 _log = logging.getLogger(__name__)
 
@@ -370,6 +370,236 @@ int aopi_nw_loo(int64_t E, int64_t M, int64_t N, int64_t P, const int64_t* qidx,
 }
 
 }  // extern "C"
+
+namespace {
+
+// exp(x) for x in [CUT, 0] in double (~1e-15 relative; degree-12 Taylor on |r| <= ln2/2); branch-free.
+static inline double exp_neg_d(double x) {
+  double n = std::floor(x * 1.4426950408889634 + 0.5);
+  double r = x - n * 0.6931471803691238 - n * 1.9082149292705877e-10;
+  double p = 2.08767569878681e-09;  // 1/12!
+  p = p * r + 2.505210838544172e-08;
+  p = p * r + 2.755731922398589e-07;
+  p = p * r + 2.755731922398589e-06;
+  p = p * r + 2.48015873015873e-05;
+  p = p * r + 1.984126984126984e-04;
+  p = p * r + 1.388888888888889e-03;
+  p = p * r + 8.333333333333333e-03;
+  p = p * r + 4.166666666666666e-02;
+  p = p * r + 1.666666666666667e-01;
+  p = p * r + 0.5;
+  p = p * r + 1.0;
+  p = p * r + 1.0;
+  int64_t bits = (static_cast<int64_t>(n) + 1023) << 52;
+  double scale;
+  std::memcpy(&scale, &bits, sizeof(double));
+  return p * scale;
+}
+static inline float expn(float x) { return exp_neg(x); }
+static inline double expn(double x) { return exp_neg_d(x); }
+
+constexpr int PA[6] = {0, 0, 0, 1, 1, 2};  // input pairs (a, b), a <= b, of the 3x3 Hessian
+constexpr int PB[6] = {0, 1, 2, 1, 2, 2};
+
+// out[d] += Σ_j v_j D_dj; with hess also out[3 + k] += Σ_j v_j D_{PA[k]} D_{PB[k]} (one fused pass)
+template <class T>
+static inline void moments(const T* __restrict__ v, const T* __restrict__ Da, const T* __restrict__ Db,
+                           const T* __restrict__ Dc, int64_t nb, bool hess, T* __restrict__ out) {
+  T m0 = 0, m1 = 0, m2 = 0;
+  if (!hess) {
+#pragma omp simd reduction(+ : m0, m1, m2)
+    for (int64_t j = 0; j < nb; ++j) m0 += v[j] * Da[j], m1 += v[j] * Db[j], m2 += v[j] * Dc[j];
+    out[0] += m0, out[1] += m1, out[2] += m2;
+    return;
+  }
+  T h0 = 0, h1 = 0, h2 = 0, h3 = 0, h4 = 0, h5 = 0;
+#pragma omp simd reduction(+ : m0, m1, m2, h0, h1, h2, h3, h4, h5)
+  for (int64_t j = 0; j < nb; ++j) {
+    const T a = v[j] * Da[j], b = v[j] * Db[j], c = v[j] * Dc[j];
+    m0 += a, m1 += b, m2 += c;
+    h0 += a * Da[j], h1 += a * Db[j], h2 += a * Dc[j], h3 += b * Db[j], h4 += b * Dc[j], h5 += c * Dc[j];
+  }
+  out[0] += m0, out[1] += m1, out[2] += m2;
+  out[3] += h0, out[4] += h1, out[5] += h2, out[6] += h3, out[7] += h4, out[8] += h5;
+}
+
+// Leave-one-out yhat [E, M, 2], d yhat / d log s jac [E, M, 2, 3] and, when hess is not null, the
+// second derivatives hess [E, M, 2, 6] (pairs PA/PB) for rows qidx, in T (float or double). With
+// a_d = -s_d D_d the logit's derivative, J_d = Cov_w(y, a_d) and
+// H_de = E_w[(y - ȳ)(a_d - ā_d)(a_e - ā_e)] + δ_de J_d (the weights are a softmax of a linear function
+// of log s, so its derivatives are moments). Moments are raw, shifted by the query row's own y.
+template <class T>
+void loo_hess(int64_t E, int64_t M, int64_t N, int64_t P, const int64_t* qidx, const T* xt, const T* yt,
+              const int64_t* len, const T* s, const uint8_t* active, T* yhat, T* jac, T* hess, int nthreads) {
+  const int64_t qblocks = (M + QB - 1) / QB;
+  const int64_t nbmax = (N + NB - 1) / NB;
+  // block boxes in float (pruning bound only)
+  std::vector<float> xf(static_cast<size_t>(E * 3 * N));
+  for (int64_t k = 0; k < E * 3 * N; ++k) xf[k] = static_cast<float>(xt[k]);
+  const std::vector<float> boxes = block_boxes(E, N, xf.data(), len, nbmax);
+  const bool want_h = hess != nullptr;
+  run_tasks(E * qblocks, nthreads, [&](int64_t task) {
+    const int64_t e = task / qblocks, r0 = (task % qblocks) * QB, nq = std::min(QB, M - r0);
+    const int64_t n = len[e], nblk = (n + NB - 1) / NB;
+    const T* x0 = xt + e * 3 * N;
+    const T* x1 = x0 + N;
+    const T* x2 = x1 + N;
+    const T* y0 = yt + e * 2 * N;
+    const T* se = s + e * P * 3;
+    const float* bx = boxes.data() + e * nbmax * 6;
+    // per (row, p): m; A[0] Σw, A[1+d] ΣwD_d, A[4+k] ΣwD_aD_b, per output o (b = 10 + 10 o):
+    // A[b] Σwy, A[b+1+d] ΣwyD_d, A[b+4+k] ΣwyD_aD_b   (y shifted by the query row's y)
+    T m[QB][2], acc[QB][2][30];
+    for (int64_t i = 0; i < nq; ++i)
+      for (int p = 0; p < 2; ++p) {
+        m[i][p] = static_cast<T>(NEG);
+        for (int k = 0; k < 30; ++k) acc[i][p][k] = 0;
+      }
+    alignas(64) T buf[NB], w[NB], D[3][NB], wy[NB];
+    const int nout = P == 1 ? 2 : 1;
+    auto visit = [&](int64_t i, int64_t p, int64_t self, int64_t k) {
+      const int64_t j0 = k * NB, nb = std::min(NB, n - j0);
+      const T *bx0 = x0 + j0, *bx1 = x1 + j0, *bx2 = x2 + j0;
+      const T q0 = x0[self], q1 = x1[self], q2 = x2[self];
+      const T* sp = se + p * 3;
+      const T s0 = sp[0], s1 = sp[1], s2 = sp[2];
+      T* __restrict__ lb = buf;
+      T* __restrict__ wb = w;
+      T* __restrict__ Da = D[0];
+      T* __restrict__ Db = D[1];
+      T* __restrict__ Dc = D[2];
+      T bm = static_cast<T>(NEG);
+#pragma omp simd reduction(max : bm)
+      for (int64_t j = 0; j < nb; ++j) {
+        T d0 = q0 - bx0[j], d1 = q1 - bx1[j], d2 = q2 - bx2[j];
+        T e0 = d0 * d0, e1 = d1 * d1, e2 = d2 * d2;
+        Da[j] = e0, Db[j] = e1, Dc[j] = e2;
+        T l = -(s0 * e0 + s1 * e1 + s2 * e2);
+        lb[j] = l;
+        bm = bm > l ? bm : l;
+      }
+      if (self >= j0 && self < j0 + nb) {
+        lb[self - j0] = static_cast<T>(NEG);
+        bm = static_cast<T>(NEG);
+#pragma omp simd reduction(max : bm)
+        for (int64_t j = 0; j < nb; ++j) bm = bm > lb[j] ? bm : lb[j];
+      }
+      if (bm <= static_cast<T>(0.5f * NEG)) return;
+      T* A = acc[i][p];
+      if (bm > m[i][p]) {
+        T f = std::exp(std::max(m[i][p] - bm, static_cast<T>(-200)));
+        if (m[i][p] - bm < static_cast<T>(CUT)) f = 0;
+        for (int k2 = 0; k2 < 30; ++k2) A[k2] *= f;
+        m[i][p] = bm;
+      }
+      const T mm = m[i][p];
+      const T cut = static_cast<T>(CUT);
+      T z = 0;
+#pragma omp simd reduction(+ : z)
+      for (int64_t j = 0; j < nb; ++j) {
+        T u = lb[j] - mm;
+        T v = expn(std::max(u, cut));
+        v = u < cut ? T(0) : v;
+        wb[j] = v;
+        z += v;
+      }
+      A[0] += z;
+      moments(wb, Da, Db, Dc, nb, want_h, A + 1);
+      for (int o = 0; o < nout; ++o) {
+        const int64_t oc = P == 1 ? o : p;  // the output column
+        const T* yo = y0 + oc * N + j0;
+        const T yq = y0[oc * N + self];
+        T sy = 0;
+        T* __restrict__ wyb = wy;
+#pragma omp simd reduction(+ : sy)
+        for (int64_t j = 0; j < nb; ++j) {
+          T v = wb[j] * (yo[j] - yq);
+          wyb[j] = v;
+          sy += v;
+        }
+        T* B = A + 10 + 10 * o;
+        B[0] += sy;
+        moments(wyb, Da, Db, Dc, nb, want_h, B + 1);
+      }
+    };
+    auto wanted = [&](int64_t p) { return active == nullptr || active[e * P + p] != 0; };
+    for (int64_t i = 0; i < nq; ++i) {
+      const int64_t self = qidx[e * M + r0 + i];
+      if (self < 0 || self >= n) continue;
+      for (int64_t p = 0; p < P; ++p)
+        if (wanted(p)) visit(i, p, self, self / NB);
+    }
+    for (int64_t k = 0; k < nblk; ++k) {
+      for (int64_t i = 0; i < nq; ++i) {
+        const int64_t self = qidx[e * M + r0 + i];
+        if (self < 0 || self >= n || k == self / NB) continue;
+        const float qv[3] = {static_cast<float>(x0[self]), static_cast<float>(x1[self]),
+                             static_cast<float>(x2[self])};
+        for (int64_t p = 0; p < P; ++p) {
+          const float spf[3] = {static_cast<float>(se[p * 3]), static_cast<float>(se[p * 3 + 1]),
+                                static_cast<float>(se[p * 3 + 2])};
+          // margin: the bound is evaluated in float; keep blocks within 1 of the cut
+          if (!wanted(p) || box_bound(bx + k * 6, qv, spf) - static_cast<float>(m[i][p]) < CUT - 1.0f) continue;
+          visit(i, p, self, k);
+        }
+      }
+    }
+    for (int64_t i = 0; i < nq; ++i) {
+      const int64_t row = e * M + r0 + i;
+      const int64_t self = qidx[row];
+      T* yh = yhat + row * 2;
+      T* J = jac + row * 6;
+      T* H = want_h ? hess + row * 12 : nullptr;
+      for (int k = 0; k < 6; ++k) J[k] = 0;
+      if (H)
+        for (int k = 0; k < 12; ++k) H[k] = 0;
+      yh[0] = yh[1] = 0;
+      if (self < 0 || self >= n) continue;
+      for (int64_t o = 0; o < 2; ++o) {
+        const int64_t p = P == 2 ? o : 0;
+        const T* A = acc[i][p];
+        if (!(A[0] > 0)) continue;
+        const T inv = T(1) / A[0];
+        const T* B = A + 10 + 10 * (P == 2 ? 0 : o);
+        const T ey = B[0] * inv;
+        yh[o] = y0[o * N + self] + ey;
+        const T* sp = se + p * 3;
+        T ed[3], eyd[3];
+        for (int d = 0; d < 3; ++d) {
+          ed[d] = A[1 + d] * inv, eyd[d] = B[1 + d] * inv;
+          J[o * 3 + d] = -sp[d] * (eyd[d] - ey * ed[d]);
+        }
+        if (H)
+          for (int kk = 0; kk < 6; ++kk) {
+            const int a = PA[kk], b = PB[kk];
+            const T c3 = B[4 + kk] * inv - ed[b] * eyd[a] - ed[a] * eyd[b] - ey * A[4 + kk] * inv +
+                         2 * ey * ed[a] * ed[b];
+            H[o * 6 + kk] = sp[a] * sp[b] * c3 + (a == b ? J[o * 3 + a] : T(0));
+          }
+      }
+    }
+  });
+}
+
+}  // namespace
+
+extern "C" {
+
+int aopi_nw_loo_hess_f32(int64_t E, int64_t M, int64_t N, int64_t P, const int64_t* qidx, const float* xt,
+                         const float* yt, const int64_t* len, const float* s, const uint8_t* active, float* yhat,
+                         float* jac, float* hess, int nthreads) {
+  loo_hess<float>(E, M, N, P, qidx, xt, yt, len, s, active, yhat, jac, hess, nthreads);
+  return 0;
+}
+
+int aopi_nw_loo_hess_f64(int64_t E, int64_t M, int64_t N, int64_t P, const int64_t* qidx, const double* xt,
+                         const double* yt, const int64_t* len, const double* s, const uint8_t* active,
+                         double* yhat, double* jac, double* hess, int nthreads) {
+  loo_hess<double>(E, M, N, P, qidx, xt, yt, len, s, active, yhat, jac, hess, nthreads);
+  return 0;
+}
+
+}  // extern "C"
 """
 
 _COMMON = ["-O3", "-ffast-math", "-fno-finite-math-only", "-fopenmp-simd"]
@@ -436,6 +666,9 @@ def library() -> ctypes.CDLL | None:
     lib.aopi_nw_loo.argtypes = [i64, i64, i64, i64, ptr, ptr, ptr, ptr, ptr, ptr, ptr, ptr, cint]
     lib.aopi_nw_predict.restype = cint
     lib.aopi_nw_loo.restype = cint
+    for fn in (lib.aopi_nw_loo_hess_f32, lib.aopi_nw_loo_hess_f64):
+        fn.argtypes = [i64, i64, i64, i64, ptr, ptr, ptr, ptr, ptr, ptr, ptr, ptr, ptr, cint]
+        fn.restype = cint
     return lib
 
 
@@ -456,8 +689,13 @@ def sort_dim(s: torch.Tensor, var: torch.Tensor) -> torch.Tensor:
     return (s * var[:, None, :]).amax(1).argmax(-1)
 
 
-def sorted_layout(x: torch.Tensor, y: torch.Tensor, lengths: torch.Tensor, dim: torch.Tensor) -> Layout:
-    """Sort each experiment's valid rows (``x [E, N, 3]``, ``y [E, N, 2]``, first ``lengths[e]``) by ``x[..., dim]``."""
+def sorted_layout(
+    x: torch.Tensor, y: torch.Tensor, lengths: torch.Tensor, dim: torch.Tensor, dtype: torch.dtype = torch.float32
+) -> Layout:
+    """Sort each experiment's valid rows (``x [E, N, 3]``, ``y [E, N, 2]``, first ``lengths[e]``) by ``x[..., dim]``.
+
+    ``dtype``: of ``xt`` / ``yt`` (float32 for every kernel; float64 only for :func:`nw_loo_hess`).
+    """
     e, n, _ = x.shape
     key = x.gather(2, dim.view(e, 1, 1).expand(e, n, 1)).squeeze(-1)
     key = key.masked_fill(torch.arange(n)[None, :] >= lengths[:, None], float("inf"))
@@ -465,7 +703,7 @@ def sorted_layout(x: torch.Tensor, y: torch.Tensor, lengths: torch.Tensor, dim: 
     xs = x.gather(1, perm[..., None].expand_as(x))
     ys = y.gather(1, perm[..., None].expand_as(y))
     rank = torch.empty_like(perm).scatter_(1, perm, torch.arange(n).expand(e, n).contiguous())
-    return Layout(dim, _c(xs.transpose(1, 2), torch.float32), _c(ys.transpose(1, 2), torch.float32), rank)
+    return Layout(dim, _c(xs.transpose(1, 2), dtype), _c(ys.transpose(1, 2), dtype), rank)
 
 
 def _threads(requested: int, work: int) -> int:
@@ -524,3 +762,42 @@ def nw_loo(
         None if act is None else act.data_ptr(), yhat.data_ptr(), jac.data_ptr(), _threads(threads, e * m * n * p),
     )
     return yhat, jac
+
+
+def nw_loo_hess(
+    qidx: torch.Tensor,
+    xt: torch.Tensor,
+    yt: torch.Tensor,
+    lengths: torch.Tensor,
+    s: torch.Tensor,
+    *,
+    threads: int,
+    active: torch.Tensor | None = None,
+    hessian: bool = True,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    """Like :func:`nw_loo`, plus the second derivatives of ``yhat`` in ``log s``, in ``xt``'s dtype.
+
+    ``xt``/``yt`` float32 or float64 (the float64 kernel is about 2x slower and exact to ~1e-15).
+    Returns ``yhat [E, M, 2]``, ``jac [E, M, 2, 3]`` and ``hess [E, M, 2, 6]`` (upper triangle of the
+    symmetric 3x3, pairs (0,0) (0,1) (0,2) (1,1) (1,2) (2,2); ``None`` unless ``hessian``).
+    """
+    lib = library()
+    assert lib is not None
+    dt = xt.dtype
+    if dt not in (torch.float32, torch.float64):
+        raise TypeError(f"nw_loo_hess needs float32 or float64 centres, got {dt}")
+    fn = lib.aopi_nw_loo_hess_f64 if dt == torch.float64 else lib.aopi_nw_loo_hess_f32
+    e, m = qidx.shape
+    n, p = xt.shape[-1], s.shape[1]
+    xt, yt, s = (_c(t, dt) for t in (xt, yt, s))
+    qidx, lengths = _c(qidx, torch.int64), _c(lengths, torch.int64)
+    act = None if active is None else _c(active, torch.uint8)
+    yhat = torch.empty(e, m, 2, dtype=dt)
+    jac = torch.empty(e, m, 2, 3, dtype=dt)
+    hess = torch.empty(e, m, 2, 6, dtype=dt) if hessian else None
+    fn(
+        e, m, n, p, qidx.data_ptr(), xt.data_ptr(), yt.data_ptr(), lengths.data_ptr(), s.data_ptr(),
+        None if act is None else act.data_ptr(), yhat.data_ptr(), jac.data_ptr(),
+        None if hess is None else hess.data_ptr(), _threads(threads, e * m * n * p),
+    )
+    return yhat, jac, hess

@@ -22,14 +22,16 @@ from typing import Any, Literal
 import torch
 
 from ._inputs import fit_inputs, masked_mean_std, query_inputs
-from ._kernel_native import Layout, library, nw_loo, nw_predict, sort_dim, sorted_layout
-from ._kernel_optim import minimize_bfgs
+from ._kernel_native import Layout, library, nw_loo, nw_loo_hess, nw_predict, sort_dim, sorted_layout
+from ._kernel_optim import MinimizeResult, minimize_bfgs, minimize_newton
 from .base import FitReport, register
 
 __all__ = ["KernelRegressor", "kernel_weights", "loo_terms"]
 
 _CUT = -80.0  # weights below exp(-80) of the largest are exactly 0 (no subnormals; same in C++)
 _PAIRS_PER_CHUNK = 1 << 20  # torch path: query rows per chunk so that E·rows·N stays near this
+_POLISH_PAIRS = 1 << 23  # full-LOO fits with at most this many kernel pairs end with a float64 polish
+_PREFIT_ROWS = 256  # polished cold fits of more than twice this many rows start from a subsample's fit
 
 
 @contextlib.contextmanager
@@ -164,6 +166,28 @@ def loo_terms(
     return yhat, jac
 
 
+_PAIR_INDEX = torch.tensor([[0, 1, 2], [1, 3, 4], [2, 4, 5]])
+
+
+def _loss_grad_hess(
+    yhat: torch.Tensor, jac: torch.Tensor, hess: torch.Tensor, target: torch.Tensor, row_ok: torch.Tensor, p: int
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Like :func:`_loss_and_grad`, plus the Hessian ``[E, P, 3, 3]`` from ``hess [E, M, 2, 6]`` (d² yhat)."""
+    r = (yhat - target) * row_ok[..., None]
+    jac = jac * row_ok[..., None, None]
+    h2 = hess[..., _PAIR_INDEX]  # [E, M, 2, 3, 3]
+    count = row_ok.sum(1).clamp_min(1).to(r.dtype)  # [E]
+    if p == 1:
+        f = (r**2).sum((1, 2)) / (2 * count)
+        g = torch.einsum("emo,emod->ed", r, jac) / count[:, None]
+        h = (torch.einsum("emod,emoc->edc", jac, jac) + torch.einsum("emo,emodc->edc", r, h2)) / count[:, None, None]
+        return f[:, None], g[:, None, :], h[:, None]
+    f = (r**2).sum(1) / count[:, None]
+    g = 2 * torch.einsum("emo,emod->eod", r, jac) / count[:, None, None]
+    h = 2 * (torch.einsum("emod,emoc->eodc", jac, jac) + torch.einsum("emo,emodc->eodc", r, h2))
+    return f, g, h / count[:, None, None, None]
+
+
 def _loss_and_grad(
     yhat: torch.Tensor, jac: torch.Tensor, target: torch.Tensor, row_ok: torch.Tensor, p: int
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -219,7 +243,7 @@ class KernelRegressor:
         max_iter: int = 100,
         tol: float = 1e-5,
         max_loo_queries: int | None = 4096,
-        inv_bandwidth_bounds: tuple[float, float] = (1e-7, 1e6),
+        inv_bandwidth_bounds: tuple[float, float] = (1e-12, 1e6),
         backend: Literal["auto", "native", "torch"] = "auto",
         num_threads: int | None = None,
         seed: int = 0,
@@ -309,6 +333,125 @@ class KernelRegressor:
         order = torch.argsort(keys, dim=1)[:, :limit]
         return torch.where(keys.gather(1, order) < 2.0, order, -1)
 
+    def _minimise(
+        self,
+        x: torch.Tensor,
+        yc: torch.Tensor,
+        n: torch.Tensor,
+        var: torch.Tensor,
+        qidx: torch.Tensor,
+        theta0: torch.Tensor,
+        lo: torch.Tensor,
+        hi: torch.Tensor,
+        *,
+        native: bool,
+        sampled: bool,
+        prefit: bool = False,
+        y_exact: torch.Tensor | None = None,
+    ) -> tuple[MinimizeResult, MinimizeResult | None, int]:
+        """Minimise the LOO error over ``log s`` from ``theta0 [E, P, 3]`` within ``[lo, hi]``.
+
+        Native: Newton with the exact Hessian on the float32 kernel, then (full LOO with at most
+        ``_POLISH_PAIRS`` kernel pairs) a float64 Newton polish to the float64 optimum; ``prefit``:
+        start from a fit on a subsample (:meth:`_prefit`) where that has fewer rows. Torch: BFGS.
+        Returns the float32 (or BFGS) result, the polish's (or None) and the subsample fit's evaluations.
+        """
+        e, nmax, _ = x.shape
+        p = self._groups
+        dt = x.dtype
+        q0 = theta0.reshape(e * p, 3).double()
+        lo2, hi2 = lo.reshape(e * p, 3).double(), hi.reshape(e * p, 3).double()
+        if not native:
+
+            def objective(theta: torch.Tensor, active: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+                f, g = self._loo(x, yc, n, theta.view(e, p, 3).to(dt), qidx, False)
+                return f.reshape(e * p), g.reshape(e * p, 3)
+
+            return minimize_bfgs(objective, q0, lo2, hi2, max_iter=self.max_iter, tol=self.tol), None, 0
+
+        # the float64 polish sees the data exactly (y centred in float64, not float32-rounded)
+        valid = torch.arange(nmax)[None, :] < n[:, None]
+        y64 = yc.double() if y_exact is None else y_exact.double()
+        y64 = torch.where(valid[..., None], y64 - masked_mean_std(y64, valid)[0], torch.zeros((), dtype=torch.float64))
+        data = {torch.float32: (x, yc), torch.float64: (x.double(), y64)}
+        targets = {k: v[1].gather(1, qidx.clamp_min(0)[..., None].expand(-1, -1, 2)).double() for k, v in data.items()}
+        row_ok = (qidx >= 0) & (n[:, None] >= 2)
+        threads = self._threads()
+
+        def make_objective(kdt: torch.dtype) -> Any:
+            layouts: dict[tuple[int, ...], tuple[Layout, torch.Tensor]] = {}
+
+            def objective(theta: torch.Tensor, active: torch.Tensor) -> tuple[torch.Tensor, ...]:
+                log_s = theta.view(e, p, 3)
+                s = log_s.exp()
+                dims = sort_dim(s, var)
+                key = tuple(dims.tolist())
+                if key not in layouts:
+                    lay = sorted_layout(*data[kdt], n, dims, kdt)
+                    sq = torch.where(qidx >= 0, lay.rank.gather(1, qidx.clamp_min(0)), -1)
+                    layouts[key] = (lay, sq)
+                lay, sq = layouts[key]
+                yhat, jac, hess = nw_loo_hess(
+                    sq, lay.xt, lay.yt, n, s.to(kdt), threads=threads, active=active.view(e, p)
+                )
+                assert hess is not None
+                f, g, h = _loss_grad_hess(yhat.double(), jac.double(), hess.double(), targets[kdt], row_ok, p)
+                return f.reshape(e * p), g.reshape(e * p, 3), h.reshape(e * p, 3, 3)
+
+            return objective
+
+        polish = not sampled and qidx.shape[1] * nmax * p * e <= _POLISH_PAIRS and self.max_iter > 0
+        prefit_evals = 0
+        if prefit and polish and nmax > 2 * _PREFIT_ROWS:
+            start, prefit_evals = self._prefit(x, yc, n, var, theta0, lo, hi)
+            q0 = start.reshape(e * p, 3).double()
+            q0 = torch.minimum(torch.maximum(q0, lo2), hi2)
+        # with a polish to follow, the float32 phase only has to land in the optimum's quadratic basin
+        tol32 = max(self.tol, 1e-3) if polish else self.tol
+        res = minimize_newton(make_objective(torch.float32), q0, lo2, hi2, max_iter=self.max_iter, tol=tol32)
+        if not polish:
+            return res, None, prefit_evals
+        fine = minimize_newton(
+            make_objective(torch.float64), res.x, lo2, hi2, max_iter=min(self.max_iter, 5),
+            tol=min(self.tol, 1e-10), stall=1e-15, decrement=1e-14,
+        )
+        return res, fine, prefit_evals
+
+    def _prefit(
+        self,
+        x: torch.Tensor,
+        yc: torch.Tensor,
+        n: torch.Tensor,
+        var: torch.Tensor,
+        theta0: torch.Tensor,
+        lo: torch.Tensor,
+        hi: torch.Tensor,
+    ) -> tuple[torch.Tensor, int]:
+        """A starting ``log s [E, P, 3]`` from a loose float32 fit on an evenly strided subsample.
+
+        Experiments with more than ``2 · _PREFIT_ROWS`` rows use ``_PREFIT_ROWS`` of them (rows
+        ``⌊k n / m⌋``, so each experiment's subsample depends only on its own data), the others all rows;
+        the subsample's optimum is moved by the normal-reference scaling ``s ∝ n^(2/7)``. Also returns
+        the number of (subsample) objective evaluations.
+        """
+        e = x.shape[0]
+        width = 2 * _PREFIT_ROWS
+        big = n > width
+        m = torch.where(big, _PREFIT_ROWS, n)
+        k = torch.arange(width)[None, :]
+        idx = torch.where(big[:, None], (k * n[:, None]) // _PREFIT_ROWS, k).clamp(max=x.shape[1] - 1)
+        idx = torch.where(k < m[:, None], idx, 0)
+        xs = x.gather(1, idx[..., None].expand(e, width, 3))
+        ys = yc.gather(1, idx[..., None].expand(e, width, 2))
+        qidx = torch.where(k < m[:, None], k, -1).expand(e, width)
+        tol, self.tol = self.tol, 1e-2
+        try:
+            res, _, _ = self._minimise(xs, ys, m, var, qidx, theta0, lo, hi, native=True, sampled=True)
+        finally:
+            self.tol = tol
+        shift = (2.0 / 7.0) * torch.log(n.clamp_min(1).double() / m.clamp_min(1).double())
+        return res.x.view(e, self._groups, 3) + shift[:, None, None], res.evaluations
+
     # ------------------------------------------------------------------ API
     def fit(
         self,
@@ -329,7 +472,10 @@ class KernelRegressor:
             :class:`FitReport`; ``loocv_mse`` is the mean over rows and both action dims of the LOO
             squared error at the fitted Σ⁻¹ (a float, or ``[E]`` when batched; NaN for an experiment
             with fewer than 2 rows). ``extra``: ``inv_bandwidth``, ``sampled_queries`` (rows per
-            experiment the LOO was estimated on, or None), ``converged [E]``, ``evaluations``, ``backend``.
+            experiment the LOO was estimated on, or None), ``converged [E]``, ``evaluations`` (full-data
+            objective evaluations, float32 and float64), ``float64_polish`` / ``float64_evaluations``
+            (the native fit's float64 Newton polish), ``prefit_evaluations`` (on the subsample a cold
+            native fit starts from), ``backend``.
 
         >>> reg = KernelRegressor(per_output=True)
         >>> obs, act = torch.rand(3, 50, 3, generator=torch.Generator().manual_seed(0)), torch.rand(3, 50, 2)
@@ -350,7 +496,9 @@ class KernelRegressor:
 
         lo = torch.log(self.inv_bandwidth_bounds[0] / var)[:, None, :].expand(e, p, 3)
         hi = torch.log(self.inv_bandwidth_bounds[1] / var)[:, None, :].expand(e, p, 3)
-        if self._log_s is not None and tuple(self._log_s.shape) == (e, p, 3):
+        cold = not (self._log_s is not None and tuple(self._log_s.shape) == (e, p, 3))
+        if not cold:
+            assert self._log_s is not None
             theta0 = self._log_s.to(dt)
         else:  # normal-reference bandwidth (what statsmodels starts cv_ls from): h = 1.06 σ n^(-1/7)
             h = 1.06 * std.squeeze(1) * n.clamp_min(1).to(dt)[:, None] ** (-1.0 / 7.0)
@@ -358,43 +506,21 @@ class KernelRegressor:
         qidx = self._query_rows(n, nmax, self.max_loo_queries)
         sampled = self.max_loo_queries is not None and nmax > self.max_loo_queries
 
-        layouts: dict[tuple[int, ...], Layout] = {}  # sorted centres, by sort input per experiment
-
-        def objective(theta: torch.Tensor, active: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-            log_s = theta.view(e, p, 3).to(dt)
-            groups = active.view(e, p)
-            want = groups.any(1)
-            layout = None
-            if native:
-                dims = sort_dim(log_s.exp(), var)
-                key = tuple(dims.tolist())
-                if key not in layouts:
-                    layouts[key] = sorted_layout(x, yc, n, dims)
-                layout = layouts[key]
-            if bool(want.all()):
-                f, g = self._loo(x, yc, n, log_s, qidx, native, groups, layout)
-            else:
-                sel = want.nonzero().squeeze(1)
-                f = torch.zeros(e, p, dtype=torch.float64)
-                g = torch.zeros(e, p, 3, dtype=torch.float64)
-                lay = None if layout is None else Layout(*(t[sel] for t in layout))
-                fs, gs = self._loo(x[sel], yc[sel], n[sel], log_s[sel], qidx[sel], native, groups[sel], lay)
-                f[sel], g[sel] = fs, gs
-            return f.reshape(e * p), g.reshape(e * p, 3)
-
         self._fit_threads = torch.get_num_threads()
         try:
             with _torch_threads(1) if native else contextlib.nullcontext():
-                res = minimize_bfgs(  # the optimiser's own arithmetic in float64
-                    objective,
-                    theta0.reshape(e * p, 3).double(),
-                    lo.reshape(e * p, 3).double(),
-                    hi.reshape(e * p, 3).double(),
-                    max_iter=self.max_iter,
-                    tol=self.tol,
+                res, polish, prefit_evals = self._minimise(
+                    x, yc, n, var, qidx, theta0, lo, hi, native=native, sampled=sampled, prefit=cold, y_exact=y
                 )
         finally:
             self._fit_threads = None
+        iterations, evaluations = res.iterations, res.evaluations
+        converged = res.converged
+        if polish is not None:
+            iterations += polish.iterations
+            evaluations += polish.evaluations
+            converged = converged | polish.converged
+            res = polish
         self._log_s = res.x.view(e, p, 3).to(dt)
         self._x, self._y, self._len = x, y, n
         self._batched = bool(batched)
@@ -404,13 +530,16 @@ class KernelRegressor:
         loocv: float | torch.Tensor = per_exp if self._batched else float(per_exp[0])
         return FitReport(
             loocv_mse=loocv,
-            iterations=res.iterations,
+            iterations=iterations,
             seconds=time.perf_counter() - t0,
             extra={
                 "inv_bandwidth": self.inv_bandwidth,
                 "sampled_queries": self.max_loo_queries if sampled else None,
-                "converged": res.converged.view(e, p).all(1),
-                "evaluations": res.evaluations,
+                "converged": converged.view(e, p).all(1),
+                "evaluations": evaluations,
+                "float64_polish": polish is not None,
+                "float64_evaluations": 0 if polish is None else polish.evaluations,
+                "prefit_evaluations": prefit_evals,
                 "backend": "native" if native else "torch",
             },
         )
