@@ -12,7 +12,8 @@ float32), weights below ``exp(-80)`` relative to the running maximum flushed to 
 slow the arithmetic and no global floating-point state is touched), threads over (experiment, query block).
 Blocks of centres whose bounding box cannot reach that threshold are skipped; callers sort the centres
 along the input whose kernel is narrowest (:func:`sorted_layout`) so that most blocks are skipped once Σ⁻¹
-is large.
+is large. :func:`nw_loo_hess` (float32 or float64) also returns the second derivatives of the
+leave-one-out prediction in ``log s``, for the fit's Newton steps.
 """
 
 from __future__ import annotations

@@ -5,11 +5,17 @@ learned diagonal Σ⁻¹.
 source prints the exponent without its minus sign; the Gaussian kernel needs it. Weights come from a
 softmax (log-sum-exp), so a query far from every point gets the nearest point's action instead of 0/0.
 ``s`` is fitted by minimising the leave-one-out squared error over D (each row predicted from the
-others, its own weight masked) with an analytic gradient and a batched, box-bounded BFGS; each
-experiment of a batch ``[E, N, .]`` has its own ``s``, all fitted in one computation.
+others, its own weight masked); each experiment of a batch ``[E, N, .]`` has its own ``s``, all
+fitted in one computation.
 
 Two numerical paths compute the same quantities: a fused C++ kernel (built on first use, see
 ``_kernel_native``) for float32, and a chunked pure-torch path (any float dtype; the fallback).
+The native fit is a batched, box-bounded Newton method on ``log s`` with the analytic Hessian (the
+weights are a softmax of a linear function of ``s``, so all derivatives are weighted moments of the
+pairwise squared differences, accumulated in the same fused pass): a cold fit of more than 512 rows
+starts from a fit on a 256-row subsample, the float32 phase stops in the optimum's quadratic basin,
+and full-LOO fits of up to 2²³ kernel pairs finish with a float64 Newton polish (exact data, a float64
+kernel), so the result is the float64 optimum. The torch path uses an analytic-gradient BFGS.
 """
 
 from __future__ import annotations
@@ -210,8 +216,9 @@ class KernelRegressor:
     Args:
         per_output: False (the source): one Σ⁻¹ for both action dimensions, ``inv_bandwidth [3]``;
             True: one per action dimension, ``inv_bandwidth [2, 3]`` (leading ``E`` after a batched fit).
-        max_iter: BFGS iterations per fit.
-        tol: stop when ``max |d loss / d log s| <= tol * loss``.
+        max_iter: Newton (native) or BFGS (torch) iterations per fit phase.
+        tol: stop when ``max |d loss / d log s| <= tol * loss`` (a native fit with a float64 polish runs
+            its float32 phase to ``max(tol, 1e-3)`` and the polish to ``min(tol, 1e-10)``).
         max_loo_queries: experiments with more valid rows than this fit on a uniformly sampled subset of
             this many query rows (drawn once per fit; every valid row stays a kernel centre, the query's
             own row excluded), an unbiased estimate of the full LOO error and its gradient.
