@@ -180,6 +180,20 @@ def test_native_loo_hessian_matches_finite_differences_of_the_jacobian(per_outpu
     torch.testing.assert_close(hess[ok].double(), h_ref[ok], **tol)
     assert h_ref[ok].abs().max() > 0.1  # real curvature, not a flat spot
     assert (hess[~ok] == 0).all()
+    # the kernel's own loss sums equal the loss, gradient and Hessian assembled from its per-row terms
+    from aopi_torch.regressors.kernel import _loss_grad_hess
+
+    sums = torch.empty(2, p, 10, dtype=torch.float64)
+    native_mod.nw_loo_hess(sq, lay.xt, lay.yt, n, log_s.double().exp(), threads=2, sums=sums)
+    target = lay.yt.transpose(1, 2).double().gather(1, sq.clamp_min(0)[..., None].expand(-1, -1, 2))
+    f, g, hh = _loss_grad_hess(yhat.double(), jac.double(), hess.double(), target, ok, p)
+    scale = (0.5 if p == 1 else 1.0) / ok.sum(1).double()[:, None]
+    # (float32: the kernel's residual is not rounded through yhat, so it is the more precise one)
+    tol = {"atol": 1e-12, "rtol": 1e-9} if dtype == torch.float64 else {"atol": 1e-7, "rtol": 1e-4}
+    torch.testing.assert_close(sums[..., 0] * scale, f, **tol)
+    torch.testing.assert_close(sums[..., 1:4] * 2 * scale[..., None], g, **tol)
+    pair = torch.tensor([[0, 1, 2], [1, 3, 4], [2, 4, 5]])
+    torch.testing.assert_close(sums[..., 4:][..., pair] * 2 * scale[..., None, None], hh, **tol)
 
 
 @pytest.mark.parametrize("per_output", [False, True])
@@ -197,7 +211,9 @@ def test_native_fit_reaches_the_float64_optimum(per_output: bool) -> None:
                     torch.arange(600)[None], False)
     var = obs.double().var(0, unbiased=False)
     at_low = log_s[0] <= torch.log(1e-12 / var) + 1e-6
-    assert (g[0].abs() <= 1e-7 * f[0][:, None]).logical_or(at_low & (g[0] > 0)).all(), (g, f, at_low)
+    # 1e-6: Σ⁻¹ is stored in float32 (its rounding alone moves the gradient by ~1e-7); the float32
+    # phase alone stops at 1e-3
+    assert (g[0].abs() <= 1e-6 * f[0][:, None]).logical_or(at_low & (g[0] > 0)).all(), (g, f, at_low)
     assert float(f.mean()) == pytest.approx(report.loocv_mse, rel=1e-7)  # the report is float32
     assert log_s.shape == (1, p, 3)
 

@@ -431,8 +431,11 @@ static inline void moments(const T* __restrict__ v, const T* __restrict__ Da, co
 // of log s, so its derivatives are moments). Moments are raw, shifted by the query row's own y.
 template <class T>
 void loo_hess(int64_t E, int64_t M, int64_t N, int64_t P, const int64_t* qidx, const T* xt, const T* yt,
-              const int64_t* len, const T* s, const uint8_t* active, T* yhat, T* jac, T* hess, int nthreads) {
+              const int64_t* len, const T* s, const uint8_t* active, T* yhat, T* jac, T* hess, double* sums,
+              int nthreads) {
   const int64_t qblocks = (M + QB - 1) / QB;
+  // per-task partial sums of the loss terms, added up in task order afterwards (deterministic)
+  std::vector<double> part(sums != nullptr ? static_cast<size_t>(E * qblocks * P * 10) : 0, 0.0);
   const int64_t nbmax = (N + NB - 1) / NB;
   // block boxes in float (pruning bound only)
   std::vector<float> xf(static_cast<size_t>(E * 3 * N));
@@ -545,6 +548,7 @@ void loo_hess(int64_t E, int64_t M, int64_t N, int64_t P, const int64_t* qidx, c
         }
       }
     }
+    double* ps = sums != nullptr ? part.data() + task * P * 10 : nullptr;
     for (int64_t i = 0; i < nq; ++i) {
       const int64_t row = e * M + r0 + i;
       const int64_t self = qidx[row];
@@ -577,9 +581,25 @@ void loo_hess(int64_t E, int64_t M, int64_t N, int64_t P, const int64_t* qidx, c
                          2 * ey * ed[a] * ed[b];
             H[o * 6 + kk] = sp[a] * sp[b] * c3 + (a == b ? J[o * 3 + a] : T(0));
           }
+        if (ps != nullptr) {  // residual r = yhat - y_self = ey: Σ r², Σ r J, Σ (J Jᵀ + r H)
+          double* q = ps + p * 10;
+          const double r = ey;
+          q[0] += r * r;
+          for (int d = 0; d < 3; ++d) q[1 + d] += r * J[o * 3 + d];
+          if (H)
+            for (int kk = 0; kk < 6; ++kk)
+              q[4 + kk] += double(J[o * 3 + PA[kk]]) * J[o * 3 + PB[kk]] + r * H[o * 6 + kk];
+        }
       }
     }
   });
+  if (sums != nullptr) {
+    for (int64_t k = 0; k < E * P * 10; ++k) sums[k] = 0.0;
+    for (int64_t task = 0; task < E * qblocks; ++task) {
+      const int64_t e = task / qblocks;
+      for (int64_t k = 0; k < P * 10; ++k) sums[e * P * 10 + k] += part[task * P * 10 + k];
+    }
+  }
 }
 
 }  // namespace
@@ -588,15 +608,15 @@ extern "C" {
 
 int aopi_nw_loo_hess_f32(int64_t E, int64_t M, int64_t N, int64_t P, const int64_t* qidx, const float* xt,
                          const float* yt, const int64_t* len, const float* s, const uint8_t* active, float* yhat,
-                         float* jac, float* hess, int nthreads) {
-  loo_hess<float>(E, M, N, P, qidx, xt, yt, len, s, active, yhat, jac, hess, nthreads);
+                         float* jac, float* hess, double* sums, int nthreads) {
+  loo_hess<float>(E, M, N, P, qidx, xt, yt, len, s, active, yhat, jac, hess, sums, nthreads);
   return 0;
 }
 
 int aopi_nw_loo_hess_f64(int64_t E, int64_t M, int64_t N, int64_t P, const int64_t* qidx, const double* xt,
                          const double* yt, const int64_t* len, const double* s, const uint8_t* active,
-                         double* yhat, double* jac, double* hess, int nthreads) {
-  loo_hess<double>(E, M, N, P, qidx, xt, yt, len, s, active, yhat, jac, hess, nthreads);
+                         double* yhat, double* jac, double* hess, double* sums, int nthreads) {
+  loo_hess<double>(E, M, N, P, qidx, xt, yt, len, s, active, yhat, jac, hess, sums, nthreads);
   return 0;
 }
 
@@ -668,7 +688,7 @@ def library() -> ctypes.CDLL | None:
     lib.aopi_nw_predict.restype = cint
     lib.aopi_nw_loo.restype = cint
     for fn in (lib.aopi_nw_loo_hess_f32, lib.aopi_nw_loo_hess_f64):
-        fn.argtypes = [i64, i64, i64, i64, ptr, ptr, ptr, ptr, ptr, ptr, ptr, ptr, ptr, cint]
+        fn.argtypes = [i64, i64, i64, i64, ptr, ptr, ptr, ptr, ptr, ptr, ptr, ptr, ptr, ptr, cint]
         fn.restype = cint
     return lib
 
@@ -775,12 +795,15 @@ def nw_loo_hess(
     threads: int,
     active: torch.Tensor | None = None,
     hessian: bool = True,
+    sums: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
     """Like :func:`nw_loo`, plus the second derivatives of ``yhat`` in ``log s``, in ``xt``'s dtype.
 
     ``xt``/``yt`` float32 or float64 (the float64 kernel is about 2x slower and exact to ~1e-15).
     Returns ``yhat [E, M, 2]``, ``jac [E, M, 2, 3]`` and ``hess [E, M, 2, 6]`` (upper triangle of the
     symmetric 3x3, pairs (0,0) (0,1) (0,2) (1,1) (1,2) (2,2); ``None`` unless ``hessian``).
+    ``sums`` (optional, float64 ``[E, P, 10]``, contiguous) receives per group, with residual
+    ``r = yhat - y_row``: ``Σ r²``, ``Σ r J`` (3) and ``Σ (J Jᵀ + r H)`` (6 pairs), over its outputs and rows.
     """
     lib = library()
     assert lib is not None
@@ -796,9 +819,12 @@ def nw_loo_hess(
     yhat = torch.empty(e, m, 2, dtype=dt)
     jac = torch.empty(e, m, 2, 3, dtype=dt)
     hess = torch.empty(e, m, 2, 6, dtype=dt) if hessian else None
+    if sums is not None and (sums.dtype != torch.float64 or tuple(sums.shape) != (e, p, 10) or not sums.is_contiguous()):
+        raise ValueError(f"sums must be a contiguous float64 [{e}, {p}, 10] tensor")
     fn(
         e, m, n, p, qidx.data_ptr(), xt.data_ptr(), yt.data_ptr(), lengths.data_ptr(), s.data_ptr(),
         None if act is None else act.data_ptr(), yhat.data_ptr(), jac.data_ptr(),
-        None if hess is None else hess.data_ptr(), _threads(threads, e * m * n * p),
+        None if hess is None else hess.data_ptr(),
+        None if sums is None else sums.data_ptr(), _threads(threads, e * m * n * p),
     )
     return yhat, jac, hess

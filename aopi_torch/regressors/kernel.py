@@ -381,8 +381,8 @@ class KernelRegressor:
         y64 = yc.double() if y_exact is None else y_exact.double()
         y64 = torch.where(valid[..., None], y64 - masked_mean_std(y64, valid)[0], torch.zeros((), dtype=torch.float64))
         data = {torch.float32: (x, yc), torch.float64: (x.double(), y64)}
-        targets = {k: v[1].gather(1, qidx.clamp_min(0)[..., None].expand(-1, -1, 2)).double() for k, v in data.items()}
         row_ok = (qidx >= 0) & (n[:, None] >= 2)
+        count = row_ok.sum(1).clamp_min(1).double()[:, None]  # [E, 1]
         threads = self._threads()
 
         def make_objective(kdt: torch.dtype) -> Any:
@@ -398,11 +398,13 @@ class KernelRegressor:
                     sq = torch.where(qidx >= 0, lay.rank.gather(1, qidx.clamp_min(0)), -1)
                     layouts[key] = (lay, sq)
                 lay, sq = layouts[key]
-                yhat, jac, hess = nw_loo_hess(
-                    sq, lay.xt, lay.yt, n, s.to(kdt), threads=threads, active=active.view(e, p)
-                )
-                assert hess is not None
-                f, g, h = _loss_grad_hess(yhat.double(), jac.double(), hess.double(), targets[kdt], row_ok, p)
+                sums = torch.empty(e, p, 10, dtype=torch.float64)
+                nw_loo_hess(sq, lay.xt, lay.yt, n, s.to(kdt), threads=threads, active=active.view(e, p), sums=sums)
+                # per group: Σ r², Σ r J, Σ (J Jᵀ + r H) over rows and the group's outputs (see _loss_grad_hess)
+                scale = (0.5 if p == 1 else 1.0) / count
+                f = sums[..., 0] * scale
+                g = sums[..., 1:4] * (2 * scale)[..., None]
+                h = sums[..., 4:][..., _PAIR_INDEX] * (2 * scale)[..., None, None]
                 return f.reshape(e * p), g.reshape(e * p, 3), h.reshape(e * p, 3, 3)
 
             return objective
