@@ -37,6 +37,7 @@ __all__ = ["KernelRegressor", "kernel_weights", "loo_terms"]
 _CUT = -80.0  # weights below exp(-80) of the largest are exactly 0 (no subnormals; same in C++)
 _PAIRS_PER_CHUNK = 1 << 20  # torch path: query rows per chunk so that E·rows·N stays near this
 _POLISH_PAIRS = 1 << 23  # full-LOO fits with at most this many kernel pairs end with a float64 polish
+_MAX_STEP = 2.0  # the largest change of any log s in one Newton iteration
 _PREFIT_ROWS = 256  # polished cold fits of more than twice this many rows start from a subsample's fit
 
 
@@ -417,7 +418,9 @@ class KernelRegressor:
             q0 = torch.minimum(torch.maximum(q0, lo2), hi2)
         # with a polish to follow, the float32 phase only has to land in the optimum's quadratic basin
         tol32 = max(self.tol, 1e-3) if polish else self.tol
-        res = minimize_newton(make_objective(torch.float32), q0, lo2, hi2, max_iter=self.max_iter, tol=tol32)
+        res = minimize_newton(
+            make_objective(torch.float32), q0, lo2, hi2, max_iter=self.max_iter, tol=tol32, max_step=_MAX_STEP
+        )
         if not polish:
             return res, None, prefit_evals
         fine = minimize_newton(
