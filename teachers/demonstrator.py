@@ -11,7 +11,7 @@ the robot records from its own sensors". The emulated human
   ``v = k_ρ ρ cos α``, ``ω = k_α α + k_ρ (sin α cos α / α)(α + h β)``,
   both scaled down together when a joystick limit is reached (the path keeps its curvature);
 - is imprecise: gains and preferred top speed vary per demonstration, the hand trembles (AR(1) joystick
-  noise), the joystick quantises, and reactions lag by 5-9 control periods (0.17-0.3 s);
+  noise), the joystick quantises, and reactions lag by 3-6 control periods (0.1-0.2 s);
 - lets go of the stick once the robot is close to the goal pose (and does not touch it again).
 
 The recording is the robot's: ``observation`` from its own odometry, ``action`` the joystick command.
@@ -35,28 +35,28 @@ class DemonstratorParams:
     """The emulated human's control law and imperfections (units in the names).
 
     >>> DemonstratorParams().k_rho
-    1.0
+    1.2
     """
 
-    k_rho: float = 1.0  # Aicardi's γ [1/s]
+    k_rho: float = 1.2  # Aicardi's γ [1/s] (a brisk driver: ~100 steps per demonstration)
     k_alpha: float = 3.0  # Aicardi's k [1/s] (> k_rho)
     h: float = 1.5  # weight of the target-heading term β
-    v_max_mps: float = 0.8  # comfortable indoor top speed
+    v_max_mps: float = 1.0  # brisk indoor top speed (the robot's command bound)
     v_min_mps: float = -0.3
     w_max_radps: float = 1.2
     gain_spread: float = 0.15  # per-demonstration log-normal spread of k_rho, k_alpha, h
-    speed_spread: float = 0.1  # per-demonstration relative spread of the preferred top speed
-    delay_steps_min: int = 5  # reaction delay, uniform in [min, max] control periods per demonstration
-    delay_steps_max: int = 9
+    speed_spread: float = 0.05  # per-demonstration relative spread of the preferred top speed
+    delay_steps_min: int = 3  # reaction delay, uniform in [min, max] control periods per demonstration
+    delay_steps_max: int = 6
     tremor_v_mps: float = 0.03  # joystick noise (stationary std)
     tremor_w_radps: float = 0.05
     tremor_corr: float = 0.9  # AR(1) coefficient per control period
     quantum_v_mps: float = 0.02  # joystick resolution
     quantum_w_radps: float = 0.02
-    stop_radius_m: float = 0.08  # let go once this close ...
-    stop_heading_rad: float = 0.12  # ... and this well aligned
-    near_radius_m: float = 0.15  # within this, steer the heading error directly
-    k_heading: float = 1.5  # [1/s] heading gain near the target
+    stop_radius_m: float = 0.15  # let go once this close ...
+    stop_heading_rad: float = 0.2  # ... and this well aligned
+    near_radius_m: float = 0.2  # within this, steer the heading error directly
+    k_heading: float = 2.5  # [1/s] heading gain near the target
 
 
 def polar_control(
@@ -139,7 +139,7 @@ class Demonstrator:
         """The noise-free law with nominal gains (zero once at the goal pose): ``[..., 3] -> [..., 2]``.
 
         >>> Demonstrator(seed=0).ideal_action(torch.zeros(3), torch.tensor([2.0, 0.0, 0.0])).tolist()
-        [0.800000011920929, 0.0]
+        [1.0, 0.0]
         """
         p = self.params
         v_max, v_min, w_max = self._limits()

@@ -66,7 +66,7 @@ def test_recorded_from_odometry_acting_on_truth():
 
 
 def test_ideal_action_closed_form():
-    demo = Demonstrator(seed=0, params=DemonstratorParams(v_max_mps=2.0, w_max_radps=5.0))
+    demo = Demonstrator(seed=0, params=DemonstratorParams(k_rho=1.0, v_max_mps=2.0, w_max_radps=5.0))
     # straight ahead, aligned: v = k_ρ ρ, ω = 0
     a = demo.ideal_action(torch.zeros(3), torch.tensor([0.5, 0.0, 0.0]))
     assert a.tolist() == pytest.approx([0.5, 0.0], abs=1e-6)
