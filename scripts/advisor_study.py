@@ -66,7 +66,9 @@ def study(args: argparse.Namespace, offset: int = 0) -> dict[str, object]:
 
     teacher = ScriptedTeacher(demonstrator=demonstrator, error_rate=args.error_rate,
                               seed=args.advisor_seed + offset, bounds=params, max_advice=args.max_advice,
-                              max_segment_fraction=args.max_segment_fraction)
+                              max_segment_fraction=args.max_segment_fraction, num_edges=args.num_edges,
+                              good_xy_m=args.good_xy, good_theta_rad=args.good_theta,
+                              point_cost=args.point_cost)
     advice = teacher.advise(before_ro, run=1)
     K = advice.batch_size[0]
     advised = len({(int(e), int(b)) for e, b in zip(advice["exp"], advice["goal_idx"])})
@@ -113,6 +115,10 @@ def main(argv: list[str] | None = None) -> list[dict[str, object]]:
     ap.add_argument("--max-advice", type=int, default=3, help="advice per execution at most")
     ap.add_argument("--max-segment-fraction", type=float, default=0.25,
                     help="longest segment the advisor marks, as a fraction of the execution")
+    ap.add_argument("--num-edges", type=int, default=8, help="segment edges per execution")
+    ap.add_argument("--good-xy", type=float, default=None, help="no advice for executions ending this close [m]")
+    ap.add_argument("--good-theta", type=float, default=None, help="... and this well aligned [rad]")
+    ap.add_argument("--point-cost", type=float, default=0.05, help="gain a marked point must earn")
     ap.add_argument("--max-steps", type=int, default=450)
     args = ap.parse_args(argv)
     results = [study(args, offset=10 * i) for i in range(args.repeats)]

@@ -11,7 +11,11 @@ controller's over the segment,
 
 with ``s`` the half-range of the action bounds (so v and ω weigh alike), minus
 ``residual_weight · Σ_Φ ‖(op(a)_t − a*_t) / s‖²`` when set (to prefer corrections that are good, not only
-better). Within ``settle_radius_m`` of the goal position the good controller's action is taken as
+better), and minus ``point_cost · |Φ|``: every point the advisor marks must earn its place (the
+source adds "only those execution points which actually received corrections"; points where the
+executed action was already about as good as the human's own spread, whose per-point squared error
+is ~0.04 against the good controller, are not worth marking), so segments shrink to the poorly
+performing part. Within ``settle_radius_m`` of the goal position the good controller's action is taken as
 (0, 0) — the pose law's turning there is an artefact of its polar coordinates, and a human at the
 display would say "stop", not "spin". "Reset goal" (operator 0)
 is scored the same way against the good controller for the pose actually reached,
@@ -24,8 +28,9 @@ candidates whose segments do not overlap the chosen ones follow (gains of disjoi
 segments longer than ``max_segment_fraction`` of the execution are not candidates. The defaults (up to
 3 advice of at most a quarter of the execution each) are what a human marks on the path: problem
 segments, not the whole run; in ``scripts/advisor_study.py`` they beat one long segment per execution.
-With ``advise_successes=False`` executions that ended within the success region get none. It never
-hands the learner actions.
+With ``advise_successes=False`` executions that ended within the success region get none; with
+``good_xy_m`` / ``good_theta_rad`` set, executions that ended that close to their goal get none. It
+never hands the learner actions.
 
 A human is emulated by ``error_rate``: with that probability an execution's advice names a wrong
 operator / parameter (uniform over the other choices) and has its segment edges jittered by up to
@@ -112,6 +117,9 @@ class ScriptedTeacher:
         success_xy_m: float = 1.0,
         success_theta_rad: float = math.pi / 2,
         advise_successes: bool = True,
+        good_xy_m: float | None = None,
+        good_theta_rad: float | None = None,
+        point_cost: float = 0.05,
         settle_radius_m: float | None = 0.25,
         max_advice: int = 3,
         residual_weight: float = 0.0,
@@ -132,6 +140,9 @@ class ScriptedTeacher:
         self.success_xy_m = float(success_xy_m)
         self.success_theta_rad = float(success_theta_rad)
         self.advise_successes = bool(advise_successes)
+        self.good_xy_m = good_xy_m
+        self.good_theta_rad = good_theta_rad
+        self.point_cost = float(point_cost)
         self.settle_radius_m = settle_radius_m
         self.max_advice = int(max_advice)
         self.residual_weight = float(residual_weight)
@@ -153,8 +164,11 @@ class ScriptedTeacher:
         gain, start, stop, total = self.score(rollout)  # [E,B,S,C], [E,B,S] ×2, [E,B]
         E, B, S, C = gain.shape
         allowed = torch.ones(E, B, S, dtype=torch.bool)
+        fp, goal0 = final_pose_of(rollout), self._goal(rollout)[:, :, 0]
         if not self.advise_successes:
-            allowed &= self._failed(final_pose_of(rollout), self._goal(rollout)[:, :, 0])[..., None]
+            allowed &= self._failed(fp, goal0)[..., None]
+        if self.good_xy_m is not None or self.good_theta_rad is not None:
+            allowed &= self._poor(fp, goal0)[..., None]
         picks = []  # (give [E,B], seg [E,B], choice [E,B]) per round: a loop over max_advice only
         for _ in range(self.max_advice):
             flat = torch.where(allowed[..., None], gain, -math.inf).reshape(E, B, S * C)
@@ -221,6 +235,7 @@ class ScriptedTeacher:
             goal=goal[:, :, 0][:, :, None].expand(E, B, S, 3).reshape(K, 3), bounds=bounds,
         )
         base_seg_err = (base_err[:, :, None] * seg).sum(-1)  # [E, B, S]
+        seg_cost = self.point_cost * seg.sum(-1).to(act.dtype)  # [E, B, S]
 
         gains = torch.full((E, B, S, len(self._choices)), -math.inf, dtype=act.dtype)
         far = self._failed(fp, goal[:, :, 0])  # [E, B]
@@ -230,13 +245,13 @@ class ScriptedTeacher:
                 ctx = OperatorContext(**{**base_ctx.__dict__, "param": torch.full((K,), p, dtype=torch.int64)})
                 _, new_act = op(ctx)
                 new_err = (sq_err(new_act.reshape(E, B, S, T, 2), ideal[:, :, None]) * seg).sum(-1)
-                g = base_seg_err - (1.0 + self.residual_weight) * new_err
+                g = base_seg_err - (1.0 + self.residual_weight) * new_err - seg_cost
                 gains[..., c] = torch.where(seg_ok, g, -math.inf)
             elif op.name == "reset_goal":
                 fp_t = fp[:, :, None].expand(E, B, T, 3)
                 relabel_err = sq_err(act, self._ideal(pose, fp_t).to(act.dtype)) * valid
                 g = self.reset_goal_weight * base_seg_err - (1.0 + self.residual_weight) * (
-                    relabel_err[:, :, None] * seg).sum(-1)
+                    relabel_err[:, :, None] * seg).sum(-1) - seg_cost
                 gains[..., c] = torch.where(seg_ok & far[..., None], g, -math.inf)
             # other observation operators have no scoring rule here: never chosen
         return gains, start, stop, total
@@ -260,6 +275,17 @@ class ScriptedTeacher:
         e_th = wrap_angle(final_pose[..., 2] - goal[..., 2]).abs()
         return (e_xy >= self.success_xy_m) | (e_th >= self.success_theta_rad)
 
+    def _poor(self, final_pose: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        """Executions that did not end well: beyond ``good_xy_m`` or ``good_theta_rad`` of the goal."""
+        e_xy = (final_pose[..., :2] - goal[..., :2]).norm(dim=-1)
+        e_th = wrap_angle(final_pose[..., 2] - goal[..., 2]).abs()
+        poor = torch.zeros(e_xy.shape, dtype=torch.bool)
+        if self.good_xy_m is not None:
+            poor |= e_xy >= self.good_xy_m
+        if self.good_theta_rad is not None:
+            poor |= e_th >= self.good_theta_rad
+        return poor
+
     def _human_errors(
         self, choice: torch.Tensor, start: torch.Tensor, stop: torch.Tensor, length: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -282,4 +308,7 @@ class ScriptedTeacher:
             "error_rate": self.error_rate, "edge_jitter": self.edge_jitter, "num_edges": self.num_edges,
             "min_gain": self.min_gain, "min_relative_gain": self.min_relative_gain,
             "reset_goal_weight": self.reset_goal_weight, "operators": [op.name for op in self.operators],
+            "point_cost": self.point_cost, "max_advice": self.max_advice,
+            "max_segment_fraction": self.max_segment_fraction, "advise_successes": self.advise_successes,
+            "good_xy_m": self.good_xy_m, "good_theta_rad": self.good_theta_rad,
         }

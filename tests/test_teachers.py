@@ -60,9 +60,30 @@ def test_advisor_finds_the_segment_that_drove_too_slowly():
     act = ideal.clone()
     act[20:, 0] = ideal[20:, 0] - 0.2  # the second half drove 0.2 m/s too slowly (= Δv of op 5 here)
     ro["action"] = act[None, None]
-    adv = advisor(max_advice=1, max_segment_fraction=1.0).advise(ro, run=0)
+    adv = advisor(max_advice=1, max_segment_fraction=1.0, point_cost=0.0).advise(ro, run=0)
     assert adv["operator"].tolist() == [5] and adv["param"].tolist() == [1]  # smooth transl. speed, inc
     assert (adv["start"].item(), adv["stop"].item()) == (20, 40)
+
+
+def test_advisor_marks_no_points_whose_correction_does_not_earn_the_point_cost():
+    ro = execution(torch.zeros(40, 2), goal=(1.0, 0.0, 0.0))
+    ideal = ProportionalController().ideal_action(ro["pose"], ro["goal"])[0, 0]
+    act = ideal.clone()
+    act[20:, 0] = ideal[20:, 0] - 0.1  # per-point squared error (0.1 / 0.75)² ≈ 0.018 < point_cost 0.05
+    ro["action"] = act[None, None]
+    assert advisor(point_cost=0.0).advise(ro, run=0).batch_size[0] > 0
+    assert advisor(point_cost=0.05).advise(ro, run=0).batch_size[0] == 0
+
+
+def test_advisor_leaves_executions_that_ended_well_alone():
+    ro = execution(torch.zeros(40, 2), goal=(1.0, 0.0, 0.0))
+    ideal = ProportionalController().ideal_action(ro["pose"], ro["goal"])[0, 0]
+    act = ideal.clone()
+    act[20:, 0] = ideal[20:, 0] - 0.2
+    ro["action"] = act[None, None]
+    e_xy = float((final_pose_of(ro)[0, 0, :2] - ro["goal"][0, 0, 0, :2]).norm())
+    assert advisor(good_xy_m=e_xy + 0.01).advise(ro, run=0).batch_size[0] == 0
+    assert advisor(good_xy_m=e_xy - 0.01).advise(ro, run=0).batch_size[0] > 0
 
 
 def test_advisor_leaves_a_good_execution_alone():
