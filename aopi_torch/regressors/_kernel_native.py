@@ -727,10 +727,15 @@ def sorted_layout(
     return Layout(dim, _c(xs.transpose(1, 2), dtype), _c(ys.transpose(1, 2), dtype), rank)
 
 
-def _threads(requested: int, work: int) -> int:
+# the Hessian pass does ~3x the work per pair, but a fit makes ~10 calls in a row: measured at N=900
+# per output (1.6 M pairs) on 2 shared cores, one thread gave a 24 ms median fit (p90 27), two 26 (p90 35)
+_LOO_HESS_THREADED = 1 << 22
+
+
+def _threads(requested: int, work: int, minimum: int = 1 << 20) -> int:
     # below ~1 M kernel pairs a call takes about a millisecond: a second thread's start-up and join
     # cost more than it saves, and on a loaded machine the join waits for a descheduled thread
-    return 1 if work < (1 << 20) else max(1, requested)
+    return 1 if work < minimum else max(1, requested)
 
 
 def _c(t: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
@@ -825,6 +830,6 @@ def nw_loo_hess(
         e, m, n, p, qidx.data_ptr(), xt.data_ptr(), yt.data_ptr(), lengths.data_ptr(), s.data_ptr(),
         None if act is None else act.data_ptr(), yhat.data_ptr(), jac.data_ptr(),
         None if hess is None else hess.data_ptr(),
-        None if sums is None else sums.data_ptr(), _threads(threads, e * m * n * p),
+        None if sums is None else sums.data_ptr(), _threads(threads, e * m * n * p, _LOO_HESS_THREADED),
     )
     return yhat, jac, hess
