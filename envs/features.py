@@ -47,10 +47,13 @@ def _constants(dtype: torch.dtype) -> tuple[torch.Tensor | float, ...]:
     return _CONSTANTS[dtype]
 
 
-def positioning_features(pose: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+def positioning_features(
+    pose: torch.Tensor, goal: torch.Tensor, *, out: torch.Tensor | None = None
+) -> torch.Tensor:
     """The 3-D positioning observation of ``pose`` relative to ``goal``.
 
-    pose: [..., 3] (x, y, θ); goal: [..., 3] (x_g, y_g, θ_g), broadcastable. Returns [..., 3].
+    pose: [..., 3] (x, y, θ); goal: [..., 3] (x_g, y_g, θ_g), broadcastable. Returns [..., 3] (written
+    into ``out`` when given: a preallocated ``[..., 3]`` float32 tensor).
 
     >>> positioning_features(torch.tensor([0.0, 0.0, 0.0]), torch.tensor([1.0, 1.0, math.pi])).tolist()  # doctest: +ELLIPSIS
     [2.0, 0.785398..., 3.14159...]
@@ -62,4 +65,4 @@ def positioning_features(pose: torch.Tensor, goal: torch.Tensor) -> torch.Tensor
     angles = wrap_angle(
         torch.stack([torch.atan2(dy, dx) - pose[..., 2], goal[..., 2] - pose[..., 2]], dim=-1)
     )
-    return torch.cat([dist_sq.unsqueeze(-1), angles], dim=-1)
+    return torch.cat([dist_sq.unsqueeze(-1), angles], dim=-1, out=out)

@@ -109,42 +109,42 @@ def rollout_from_state(
     # batches); the policy runs outside it, so a regressor never caches an inference tensor
     inference = torch.inference_mode()
     with torch.no_grad(), single_thread():
-        # time-major buffers: every per-step write is one contiguous copy; the output views them
+        # time-major buffers: each step writes its results straight into its rows (``out=``), so recording
+        # costs no per-step copies; the output views them
         poses_buf = torch.empty((t_max + 1, *batch, 2, 3))  # row t+1: after step t
         obs_buf = torch.empty((t_max + 1, *batch, 3))
-        av_buf = torch.empty((t_max, *batch, 4))  # action (clipped), velocity
+        act_buf = torch.empty((t_max, *batch, 2))  # the executed (clipped) command
+        vel_buf = torch.empty((t_max, *batch, 2))
         term_buf = torch.empty((t_max, *batch), dtype=torch.bool)
-        theta_buf = torch.empty((t_max, *batch, 2))  # headings again, densely: a cheap range check later
         noise = torch.empty((*batch, NOISE_DIM))
         ended = torch.zeros(batch, dtype=torch.bool)
-        rows = tuple(zip(av_buf, poses_buf[1:], obs_buf[1:], term_buf, theta_buf))  # per-step views, once
+        act_shape = act_buf.shape[1:]
+        # per-step views, made once
+        rows = tuple(zip(act_buf, zip(poses_buf[1:], vel_buf, obs_buf[1:], term_buf)))
         with inference:
             state = initial_state(goals, torch.randn((*batch, INIT_NOISE_DIM), generator=generator), c)
-            obs = positioning_features(state.odom, goals)
             poses_buf[0] = state.poses
-            obs_buf[0] = obs
+            state = state._replace(poses=poses_buf[0])
+            obs = positioning_features(state.odom, goals, out=obs_buf[0])
         n = 0
-        for t, (av_t, poses_t, obs_t, term_t, theta_t) in enumerate(rows):
+        for t, (act_t, out_t) in enumerate(rows):
             if not policy_inference_mode:
                 action = act_fn(obs, state, t)
             with inference:
                 if policy_inference_mode:
                     action = act_fn(obs, state, t)
-                action = torch.clamp(action.to(torch.float32), c.act_low, c.act_high)  # the executed command
+                action = action.to(torch.float32)
+                if action.shape != act_shape:
+                    action = action.expand(act_shape)
+                torch.clamp(action, c.act_low, c.act_high, out=act_t)  # the executed command
                 noise.normal_(generator=generator)
-                state, obs, term = segway_step(state, action, noise, c, clip=False)
-                torch.cat([action.expand_as(state.vel), state.vel], dim=-1, out=av_t)
-                poses_t.copy_(state.poses)
-                obs_t.copy_(obs)
-                term_t.copy_(term)
-                theta_t.copy_(state.poses[..., 2])
+                state, obs, _ = segway_step(state, act_t, noise, c, clip=False, out=out_t)
                 n = t + 1
                 if t % 4 == 3:
                     ended |= term_buf[t - 3 : n].any(0)
                     if bool(ended.all()):
                         break
-        act, vel = av_buf[:n, ..., :2], av_buf[:n, ..., 2:]
-        bufs = (poses_buf[: n + 1], obs_buf[: n + 1], act, vel, term_buf[:n], theta_buf[:n])
+        bufs = (poses_buf[: n + 1], obs_buf[: n + 1], act_buf[:n], vel_buf[:n], term_buf[:n])
         return _assemble(*bufs, goals, c, batch, time_limit=n == t_max)
 
 
@@ -154,7 +154,6 @@ def _assemble(
     act: torch.Tensor,
     vel: torch.Tensor,
     term: torch.Tensor,
-    theta: torch.Tensor,
     goals: torch.Tensor,
     c: SegwayConstants,
     batch: torch.Size,
@@ -182,7 +181,7 @@ def _assemble(
     valid = steps[:n].unsqueeze(1) < length  # [n, nb]
     flags = [term_f[:n], trunc_f[:n], done_f[:n]]
     poses_f, obs_f = poses.reshape(n + 1, nb, 6), obs.reshape(n + 1, nb, 3)  # views
-    lo, hi = torch.aminmax(theta[:n])  # headings after each step (the start is within (-π, π])
+    lo, hi = torch.aminmax(poses_f[..., 2::3])  # every heading (one strided pass after the loop)
     if float(hi) > math.pi or float(lo) <= -math.pi:
         poses_f[..., 2::3] = wrap_angle(poses_f[..., 2::3])
     if not bool(valid.all()):

@@ -266,6 +266,7 @@ def segway_step(
     c: SegwayConstants,
     *,
     clip: bool = True,
+    out: tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
 ) -> tuple[SegwayState, torch.Tensor, torch.Tensor]:
     """One control period of every environment: the single dynamics function of this package.
 
@@ -273,6 +274,9 @@ def segway_step(
     already is); ``noise`` ``[*batch, NOISE_DIM]`` standard normals. Returns ``(state, observation
     [*, 3] from odometry, terminated [*])`` (stopped after moving). The time limit and the reward
     (:func:`positioning_reward`) are the caller's: the fast rollout scores a whole trajectory at once.
+    ``out``: optional preallocated ``(poses [*, 2, 3], vel [*, 2], observation [*, 3], terminated [*])``
+    the step writes into (the same values; the fast rollout passes rows of its time-major buffers, so
+    recording costs no copies); the returned state and tensors are then those tensors.
     Pure tensor code, no Python loop over the batch; kept to few kernel calls (they dominate at small B).
 
     >>> c = SegwayConstants.from_params(SegwayParams(speed_noise_mps=0.0, speed_noise_frac=0.0))
@@ -281,26 +285,29 @@ def segway_step(
     >>> bool(s.vel[0, 0] < 0)  # the balancing base first rolls back
     True
     """
+    o_poses, o_vel, o_obs, o_term = (None,) * 4 if out is None else out
     a = torch.clamp(action, c.act_low, c.act_high) if clip else action
     ref = state.ref + torch.clamp(a - state.ref, c.neg_rate, c.rate)
     body = torch.lerp(state.body, ref, c.lag)
     vel = torch.lerp(body, ref, c.nmp)
-    vel = torch.addcmul(vel, noise[..., :2], torch.addcmul(c.noise0, c.noise1, ref.abs()))
+    vel = torch.addcmul(vel, noise[..., :2], torch.addcmul(c.noise0, c.noise1, ref.abs()), out=o_vel)
     vel_abs = vel.abs()
     vel_odom = (state.odom_gain * vel.unsqueeze(-2)).sum(-1)
     vel_odom = torch.addcmul(vel_odom, noise[..., 2:4], torch.sqrt(vel_abs @ c.slip_var_t))
     vels = torch.stack([vel, vel_odom], dim=-2)  # [*, 2 (true, odom), 2 (v, ω)]
     # unicycle with midpoint heading θm, as one multiply-add for (x, y, θ) of both poses:
-    # (v cos θm, v sin θm, ω)·dt = (v, v, ω) * sin(θm·(1, 1, 0) + (π/2, 0, π/2))·dt
+    # (v cos θm, v sin θm, ω)·dt = (v, v, ω) * sin(θm·(1, 1, 0) + (π/2, 0, π/2))·dt; (v, v, ω) as one cat
+    # (exactly ``vels @ c.speed_to_rates``, without the matmul's overhead)
     th_mid = torch.add(state.poses[..., 2:], vels[..., 1:], alpha=0.5 * c.dt_s)  # [*, 2, 1]
     trig = torch.sin(torch.addcmul(c.phase, th_mid, c.mid_mask))  # [*, 2, 3]
-    poses = torch.addcmul(state.poses, vels @ c.speed_to_rates, trig, value=c.dt_s)
+    rates = torch.cat([vels[..., :1], vels], dim=-1)  # [*, 2, 3] (v, v, ω)
+    poses = torch.addcmul(state.poses, rates, trig, value=c.dt_s, out=o_poses)
 
     # (tensor constants: an op with a Python scalar costs an extra conversion kernel)
     still = torch.where((vel_abs < c.stop_thresh).all(-1), state.still + c.one, c.zero)
     moved = state.moved | (vel_abs[..., 0] > c.moving_t)
-    terminated = moved & (still >= c.stopped_steps_t)
-    obs = positioning_features(poses[..., 1, :], state.goal)
+    terminated = torch.bitwise_and(moved, still >= c.stopped_steps_t, out=o_term)
+    obs = positioning_features(poses[..., 1, :], state.goal, out=o_obs)
     return SegwayState(poses, ref, body, vel, state.odom_gain, state.goal, still, moved), obs, terminated
 
 
