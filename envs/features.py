@@ -58,11 +58,10 @@ def positioning_features(
     >>> positioning_features(torch.tensor([0.0, 0.0, 0.0]), torch.tensor([1.0, 1.0, math.pi])).tolist()  # doctest: +ELLIPSIS
     [2.0, 0.785398..., 3.14159...]
     """
-    dx = goal[..., 0] - pose[..., 0]
-    dy = goal[..., 1] - pose[..., 1]
+    (x, y, theta), (xg, yg, theta_g) = pose.unbind(-1), goal.unbind(-1)  # two view calls, not seven
+    dx = xg - x
+    dy = yg - y
     dist_sq = dx * dx + dy * dy
     # bearing and heading difference wrapped in one call (elementwise: the same values, half the kernels)
-    angles = wrap_angle(
-        torch.stack([torch.atan2(dy, dx) - pose[..., 2], goal[..., 2] - pose[..., 2]], dim=-1)
-    )
+    angles = wrap_angle(torch.stack([torch.atan2(dy, dx) - theta, theta_g - theta], dim=-1))
     return torch.cat([dist_sq.unsqueeze(-1), angles], dim=-1, out=out)

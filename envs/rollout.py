@@ -133,7 +133,8 @@ def rollout_from_state(
             with inference:
                 if policy_inference_mode:
                     action = act_fn(obs, state, t)
-                action = action.to(torch.float32)
+                if action.dtype is not torch.float32:
+                    action = action.to(torch.float32)
                 if action.shape != act_shape:
                     action = action.expand(act_shape)
                 torch.clamp(action, c.act_low, c.act_high, out=act_t)  # the executed command

@@ -210,9 +210,12 @@ def positioning_reward(pose: torch.Tensor, goal: torch.Tensor, c: SegwayConstant
     """
     err = goal - pose
     dx, dy = err[..., 0], err[..., 1]
-    e_xy = torch.addcmul(dx * dx, dy, dy).sqrt()  # (hypot is several times slower on CPU)
-    e_theta = wrap_angle_lazy(err[..., 2]).abs()
-    return torch.add(e_xy, e_theta, alpha=c.heading_weight).neg()
+    # in place on this function's own temporaries: the same kernels, fewer fresh buffers (whose first
+    # touch costs page faults when the fast rollout scores a whole trajectory)
+    e_xy = dx * dx
+    e_xy = torch.addcmul(e_xy, dy, dy, out=e_xy).sqrt_()  # (hypot is several times slower on CPU)
+    e_theta = wrap_angle_lazy(err[..., 2]).abs_()
+    return e_xy.add_(e_theta, alpha=c.heading_weight).neg_()
 
 
 def wrap_angle_lazy(angle: torch.Tensor) -> torch.Tensor:
@@ -292,7 +295,8 @@ def segway_step(
     vel = torch.lerp(body, ref, c.nmp)
     vel = torch.addcmul(vel, noise[..., :2], torch.addcmul(c.noise0, c.noise1, ref.abs()), out=o_vel)
     vel_abs = vel.abs()
-    vel_odom = (state.odom_gain * vel.unsqueeze(-2)).sum(-1)
+    gv = state.odom_gain * vel.unsqueeze(-2)  # [*, 2, 2]
+    vel_odom = torch.add(gv[..., 0], gv[..., 1])  # the 2-term row sums (a sum(-1) kernel is slower)
     vel_odom = torch.addcmul(vel_odom, noise[..., 2:4], torch.sqrt(vel_abs @ c.slip_var_t))
     vels = torch.stack([vel, vel_odom], dim=-2)  # [*, 2 (true, odom), 2 (v, ω)]
     # unicycle with midpoint heading θm, as one multiply-add for (x, y, θ) of both poses:
