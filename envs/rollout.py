@@ -91,6 +91,8 @@ def rollout_from_state(
     (at most ``max_steps``). ``policy_inference_mode=True`` also runs ``act_fn`` in inference mode (about
     10 µs less per step at B = 64): only for controllers that keep no tensors they create (a regressor
     caching state in ``predict`` would keep inference tensors, which autograd later refuses).
+    ``act_fn`` must not modify ``observation`` or ``state.poses`` in place: each step writes its results
+    straight into the rollout's buffers (no per-step copies), so those are views of the record.
 
     >>> goals = torch.tensor([[2.0, 0.5, 0.0], [1.5, -0.5, 0.3]])
     >>> td = rollout_from_state(lambda obs, s, t: torch.tensor([0.5, 0.0]).expand(2, 2), goals,
