@@ -4,8 +4,8 @@ from __future__ import annotations
 
 __version__ = "0.1.0"
 
-from .dataset import Dataset, Source  # noqa: E402
-from .config import TrainConfig  # noqa: E402
-from .trainer import Trainer  # noqa: E402
+from .config import TrainConfig
+from .dataset import Dataset, Source
+from .trainer import Trainer
 
-__all__ = ["__version__", "Dataset", "Source", "TrainConfig", "Trainer"]
+__all__ = ["Dataset", "Source", "TrainConfig", "Trainer", "__version__"]

@@ -3,6 +3,6 @@ import os
 # numpy/scipy BLAS threads fight torch's on a 2-core machine.
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-import torch  # noqa: E402
+import torch
 
 torch.set_flush_denormal(True)

@@ -8,7 +8,7 @@ import argparse
 import importlib
 import sys
 
-__all__ = ["main", "build_parser"]
+__all__ = ["build_parser", "main"]
 
 # module name (under aopi_torch.cli) for each sub-command, in --help order
 _COMMANDS = ["reproduce", "train", "evaluate", "fit_demo"]

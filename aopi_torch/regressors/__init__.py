@@ -9,9 +9,9 @@ from .mlp import MLPRegressor
 
 __all__ = [
     "REGRESSORS",
-    "KernelRegressor",
     "FitReport",
     "KNNRegressor",
+    "KernelRegressor",
     "MLPRegressor",
     "Regressor",
     "available",

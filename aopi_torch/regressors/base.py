@@ -8,14 +8,15 @@ experiments, each with its own data and parameters, fitted in one computation. `
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable, Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import torch
 
 from ..registry import Registry
 
-__all__ = ["FitReport", "Regressor", "REGRESSORS", "register", "make", "available"]
+__all__ = ["REGRESSORS", "FitReport", "Regressor", "available", "make", "register"]
 
 
 @dataclass
