@@ -25,6 +25,17 @@ class MinimizeResult(NamedTuple):
     evaluations: int
 
 
+
+def _projected_gradient(
+    x: torch.Tensor, f: torch.Tensor, g: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor, tol: float
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Box-constrained stationarity of every problem: ``free [Q, d]`` (coordinates not pinned at a bound by
+    their gradient), the projected gradient ``pg [Q, d]`` and ``small [Q]`` (its largest entry is at most
+    ``tol · |f|``)."""
+    free = ~(((x <= lower) & (g > 0)) | ((x >= upper) & (g < 0)))
+    pg = g * free
+    return free, pg, pg.abs().amax(-1) <= tol * f.abs()
+
 def minimize_bfgs(
     fun: Objective,
     x0: torch.Tensor,
@@ -66,9 +77,7 @@ def minimize_bfgs(
     tiny = torch.finfo(dt).tiny
     iterations = 0
     for _ in range(max_iter):
-        free = ~(((x <= lower) & (g > 0)) | ((x >= upper) & (g < 0)))
-        pg = g * free
-        small = pg.abs().amax(-1) <= tol * f.abs()
+        free, pg, small = _projected_gradient(x, f, g, lower, upper, tol)
         converged |= small & ~done
         done |= small
         if bool(done.all()):
@@ -178,9 +187,7 @@ def minimize_newton(
     tiny = torch.finfo(dt).tiny
     iterations = 0
     for _ in range(max_iter):
-        free = ~(((x <= lower) & (g > 0)) | ((x >= upper) & (g < 0)))
-        pg = g * free
-        small = pg.abs().amax(-1) <= tol * f.abs()
+        free, pg, small = _projected_gradient(x, f, g, lower, upper, tol)
         converged |= small & ~done
         done |= small
         if bool(done.all()):
