@@ -25,7 +25,6 @@ class MinimizeResult(NamedTuple):
     evaluations: int
 
 
-
 def _projected_gradient(
     x: torch.Tensor, f: torch.Tensor, g: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor, tol: float
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
