@@ -37,11 +37,9 @@ which other seeds share its batch (a batch is reproducible as a whole).
 
 from __future__ import annotations
 
-import json
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import torch
@@ -51,6 +49,7 @@ from .config import TrainConfig
 from .dataset import Dataset, Source
 from .logging import TensorBoardLogger
 from .metrics import FinalErrors, final_errors
+from .policy_io import SavedPolicy, evaluate_policy, load_policy, save_result  # re-exported for old imports
 
 __all__ = [
     "CombinedTeacher",
@@ -633,84 +632,3 @@ class Trainer:
             for j, op in enumerate(self.operators):
                 name = getattr(op, "name", str(j))
                 log.scalars(f"teacher/operator/{name}", ops[:, j], run, mask=active)
-
-
-# ------------------------------------------------------------------------------------- save / load
-
-
-def save_result(result: TrainResult, out_dir: str | Path) -> Path:
-    """Write what ``aopi eval`` needs, no pickled objects: ``config.json``, ``experiments.json``,
-    ``dataset/`` (Dataset memmap + manifest) and ``regressor.pt`` (the regressor's ``state_dict``).
-
-    :func:`load_policy` rebuilds the regressor from ``config.regressor`` (a registry name), so a run
-    trained with a factory instead of a registered name cannot be loaded back by name.
-    """
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    result.config.save(out / "config.json")
-    (out / "experiments.json").write_text(json.dumps(
-        [{"name": f"{v}-seed{s}", "variant": v, "seed": s, "practice_runs": int(n)}
-         for (v, s), n in zip(result.experiments, result.practice_runs.tolist())], indent=2) + "\n")
-    result.dataset.save(out / "dataset")
-    torch.save(result.regressor.state_dict(), out / "regressor.pt")
-    return out
-
-
-@dataclass
-class SavedPolicy:
-    """A trained batch loaded back: config, experiment list, Dataset ``[E, ·]`` and fitted regressor."""
-
-    config: TrainConfig
-    experiments: list[dict[str, Any]]
-    dataset: Dataset
-    regressor: Any
-
-
-def load_policy(run_dir: str | Path) -> SavedPolicy:
-    """Load what :func:`save_result` wrote; a folder that does not hold it is refused with one line."""
-    from .regressors import make
-
-    d = Path(run_dir)
-    missing = [n for n in ("config.json", "experiments.json", "dataset", "regressor.pt") if not (d / n).exists()]
-    if missing:
-        raise ValueError(f"{d}: not a saved training run (missing {', '.join(missing)}); "
-                         "write one with `aopi train --out DIR`")
-    config = TrainConfig.load(d / "config.json")
-    experiments = json.loads((d / "experiments.json").read_text())
-    dataset = Dataset.load(d / "dataset")
-    if dataset.num_experiments != len(experiments):
-        raise ValueError(f"{d}: dataset has {dataset.num_experiments} experiments, experiments.json "
-                         f"lists {len(experiments)}")
-    state = torch.load(d / "regressor.pt", weights_only=True)
-    regressor = make(config.regressor, **config.regressor_kwargs)
-    regressor.load_state_dict(state)
-    return SavedPolicy(config, experiments, dataset, regressor)
-
-
-def evaluate_policy(
-    regressor: Any,
-    goals: torch.Tensor,
-    *,
-    seed: int = 0,
-    env_params: Any = None,
-    max_steps: int | None = None,
-) -> tuple[FinalErrors, TensorDict]:
-    """Roll a batched-fitted regressor out on ``goals [E, N, 3]`` (true-pose scoring).
-
-    Returns ``(FinalErrors [E, N], rollout [E, N, T])``.
-    """
-    from .envs import SegwayEnv, final_pose, rollout
-
-    kw: dict[str, Any] = {"seed": int(seed)}
-    if env_params is not None:
-        kw["params"] = env_params
-    if max_steps is not None:
-        kw["max_steps"] = max_steps
-    env = SegwayEnv(batch_size=list(goals.shape[:2]), **kw)
-
-    def policy(obs: torch.Tensor) -> torch.Tensor:
-        with torch.no_grad():
-            return regressor.predict(obs)
-
-    ro = rollout(env, policy, goals, max_steps=max_steps)
-    return final_errors(final_pose(ro), goals), ro

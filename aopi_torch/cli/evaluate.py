@@ -32,7 +32,8 @@ def add_parser(subparsers: Any) -> None:
 def run(args: argparse.Namespace) -> int:
     import torch
 
-    from ..trainer import evaluate_policy, load_policy, make_goal_sets
+    from ..policy_io import evaluate_policy, load_policy
+    from ..trainer import make_goal_sets
 
     def fail(msg: str) -> int:
         print(f"aopi eval: error: {msg}", file=sys.stderr)

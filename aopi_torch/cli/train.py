@@ -38,8 +38,9 @@ def add_parser(subparsers: Any) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from ..logging import TensorBoardLogger
+    from ..policy_io import save_result
     from ..reproduce import build_summary, format_table, write_summary
-    from ..trainer import Trainer, experiment_names, make_teacher, mix_seeds, save_result
+    from ..trainer import Trainer, experiment_names, make_teacher, mix_seeds
 
     def fail(msg: str) -> int:
         print(f"aopi train: error: {msg}", file=sys.stderr)
