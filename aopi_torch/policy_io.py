@@ -2,12 +2,13 @@
 
 A run folder holds ``config.json``, ``experiments.json``, ``dataset/`` (Dataset memmap + manifest) and
 ``regressor.pt`` (the regressor's ``state_dict``): state and config, never pickled objects. Loading
-rebuilds the regressor from ``config.regressor`` (a registry name).
+rebuilds the regressor from ``config.regressor`` (a registry name) or from a factory the caller passes.
 """
 
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -20,16 +21,20 @@ from .dataset import Dataset
 from .metrics import FinalErrors, final_errors
 
 if TYPE_CHECKING:
+    from .regressors import Regressor
     from .trainer import TrainResult
 
 __all__ = ["SavedPolicy", "evaluate_policy", "load_policy", "save_result"]
+
+_RUN_FILES = ("config.json", "experiments.json", "dataset", "regressor.pt")
+
 
 def save_result(result: TrainResult, out_dir: str | Path) -> Path:
     """Write what ``aopi eval`` needs, no pickled objects: ``config.json``, ``experiments.json``,
     ``dataset/`` (Dataset memmap + manifest) and ``regressor.pt`` (the regressor's ``state_dict``).
 
-    :func:`load_policy` rebuilds the regressor from ``config.regressor`` (a registry name), so a run
-    trained with a factory instead of a registered name cannot be loaded back by name.
+    :func:`load_policy` rebuilds the regressor from ``config.regressor`` (a registry name); a run whose
+    regressor is not registered where it is loaded needs ``load_policy(dir, regressor=factory)``.
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -52,25 +57,39 @@ class SavedPolicy:
     regressor: Any
 
 
-def load_policy(run_dir: str | Path) -> SavedPolicy:
-    """Load what :func:`save_result` wrote; a folder that does not hold it is refused with one line."""
-    from .regressors import make
+def load_policy(run_dir: str | Path, *, regressor: Callable[[], Regressor] | None = None) -> SavedPolicy:
+    """Load what :func:`save_result` wrote; a folder that does not hold it is refused with one line.
+
+    regressor: a zero-argument factory for the saved regressor, used instead of the registry (needed when
+    ``config.regressor`` is not a registered name here, e.g. a plug-in registered only in the training
+    script); its ``load_state_dict`` receives ``regressor.pt``.
+
+    >>> load_policy("/nonexistent")  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    ...
+    ValueError: /nonexistent: not a saved training run (missing config.json, ...); write one with `aopi train --out DIR`
+    """
+    from .regressors import REGRESSORS, make
 
     d = Path(run_dir)
-    missing = [n for n in ("config.json", "experiments.json", "dataset", "regressor.pt") if not (d / n).exists()]
+    missing = [n for n in _RUN_FILES if not (d / n).exists()]
     if missing:
         raise ValueError(f"{d}: not a saved training run (missing {', '.join(missing)}); "
                          "write one with `aopi train --out DIR`")
     config = TrainConfig.load(d / "config.json")
+    if regressor is None and config.regressor not in REGRESSORS:
+        known = ", ".join(sorted(REGRESSORS)) or "none"
+        raise ValueError(f"{d}: regressor {config.regressor!r} is not a registered name (registered: {known}); "
+                         "register it first, or load with load_policy(run_dir, regressor=<factory>)")
     experiments = json.loads((d / "experiments.json").read_text())
     dataset = Dataset.load(d / "dataset")
     if dataset.num_experiments != len(experiments):
         raise ValueError(f"{d}: dataset has {dataset.num_experiments} experiments, experiments.json "
                          f"lists {len(experiments)}")
     state = torch.load(d / "regressor.pt", weights_only=True)
-    regressor = make(config.regressor, **config.regressor_kwargs)
-    regressor.load_state_dict(state)
-    return SavedPolicy(config, experiments, dataset, regressor)
+    reg = regressor() if regressor is not None else make(config.regressor, **config.regressor_kwargs)
+    reg.load_state_dict(state)
+    return SavedPolicy(config, experiments, dataset, reg)
 
 
 def evaluate_policy(

@@ -5,7 +5,7 @@ import json
 import pytest
 import torch
 
-from aopi_torch import Source
+from aopi_torch import Source, policy_io
 from aopi_torch.config import TrainConfig
 from aopi_torch.f3mrp import empty_advice, make_advice
 from aopi_torch.logging import TensorBoardLogger
@@ -244,6 +244,39 @@ def test_save_and_load_policy_round_trip(tmp_path, small_run):
     assert torch.equal(saved.regressor.predict(obs), small_run.regressor.predict(obs))
     with pytest.raises(ValueError, match="not a saved training run"):
         load_policy(tmp_path)
+
+
+def test_load_policy_of_an_unregistered_regressor_needs_a_factory(tmp_path):
+    name = "mean_action_io_test"
+    register(name)(MeanAction)
+    try:
+        cfg = TrainConfig(seeds=[0], variants=["base"], **{**SMALL, "regressor": name})
+        result = Trainer(cfg, path_figures=False).run()
+        save_result(result, tmp_path)
+    finally:
+        REGRESSORS.remove(name)
+    with pytest.raises(ValueError, match=f"regressor '{name}' is not a registered name") as err:
+        policy_io.load_policy(tmp_path)
+    assert "\n" not in str(err.value) and "regressor=" in str(err.value)
+    saved = policy_io.load_policy(tmp_path, regressor=MeanAction)
+    assert isinstance(saved.regressor, MeanAction)
+    assert torch.equal(saved.regressor.mean, result.regressor.mean)
+    obs = torch.zeros(1, 4, 3)
+    assert torch.equal(saved.regressor.predict(obs), result.regressor.predict(obs))
+
+
+def test_load_policy_factory_replaces_the_registry(tmp_path, small_run):
+    save_result(small_run, tmp_path)
+    made = []
+
+    def factory():
+        made.append(REGRESSORS.get("knn")(**small_run.config.regressor_kwargs))
+        return made[-1]
+
+    saved = policy_io.load_policy(tmp_path, regressor=factory)
+    assert len(made) == 1 and saved.regressor is made[0]
+    obs = torch.rand(8, 5, 3, generator=torch.Generator().manual_seed(1)) * torch.tensor([4.0, 1.0, 1.0])
+    assert torch.equal(saved.regressor.predict(obs), small_run.regressor.predict(obs))
 
 
 def test_reproduce_writes_summary_schema_and_figures(tmp_path):
