@@ -171,16 +171,24 @@ def t_quantile(p: float, df: float) -> float:
     return 0.5 * (lo + hi)
 
 
-def mean_ci95(values: Sequence[float] | torch.Tensor) -> dict[str, object]:
+def mean_ci95(
+    values: Sequence[float] | torch.Tensor, bounds: tuple[float, float] | None = None
+) -> dict[str, object]:
     """Mean and two-sided 95 % t confidence interval of per-seed values.
 
-    values: ``[S]``. Returns ``{"mean": float, "ci95": [lo, hi], "per_seed": [...]}`` — the ``STAT`` of
-    ``summary.json``. With a single seed the interval is undefined and written as ``[null, null]``.
+    values: ``[S]``; bounds: ``(low, high)`` the statistic cannot leave, the interval is clipped to it
+    (``(0, 1)`` for a success rate, ``(0, math.inf)`` for errors and sizes; None: unclipped). Returns
+    ``{"mean": float, "ci95": [lo, hi], "per_seed": [...]}`` — the ``STAT`` of ``summary.json``. With a
+    single seed the interval is undefined and written as ``[null, null]``.
 
     >>> s = mean_ci95([1.0, 2.0, 3.0])
     >>> s["mean"], [round(v, 4) for v in s["ci95"]]
     (2.0, [-0.4841, 4.4841])
+    >>> [round(v, 4) for v in mean_ci95([0.9, 1.0, 1.0], bounds=(0.0, 1.0))["ci95"]]
+    [0.8232, 1.0]
     """
+    if bounds is not None and not bounds[0] <= bounds[1]:
+        raise ValueError(f"mean_ci95 bounds must be (low, high) with low <= high, got {bounds}")
     x = torch.as_tensor(values, dtype=torch.float64).flatten()
     if x.numel() == 0:
         raise ValueError("mean_ci95 needs at least one value")
@@ -190,4 +198,7 @@ def mean_ci95(values: Sequence[float] | torch.Tensor) -> dict[str, object]:
     if n < 2:
         return {"mean": mean, "ci95": [None, None], "per_seed": per_seed}
     half = t_quantile(0.975, n - 1) * float(x.std(unbiased=True)) / math.sqrt(n)
-    return {"mean": mean, "ci95": [mean - half, mean + half], "per_seed": per_seed}
+    lo, hi = mean - half, mean + half
+    if bounds is not None:
+        lo, hi = max(lo, float(bounds[0])), min(hi, float(bounds[1]))
+    return {"mean": mean, "ci95": [lo, hi], "per_seed": per_seed}

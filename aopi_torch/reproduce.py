@@ -9,8 +9,9 @@
                          "curve": [{"run": int, "success_rate": float, "pos_error_m": float,
                                     "heading_error_rad": float, "dataset_size": float}, ...]}}}
 
-with ``STAT = {"mean": float, "ci95": [lo, hi], "per_seed": [...]}`` (95 % t interval over seeds) and NAME
-in ``base``, ``fb``, ``fb_h``, ``m_demo``. ``success_rate`` is a fraction in [0, 1]. A curve point is the
+with ``STAT = {"mean": float, "ci95": [lo, hi], "per_seed": [...]}`` (95 % t interval over seeds, clipped to
+the values the statistic can take: [0, 1] for ``success_rate``, ≥ 0 for the errors and the dataset size) and
+NAME in ``base``, ``fb``, ``fb_h``, ``m_demo``. ``success_rate`` is a fraction in [0, 1]. A curve point is the
 mean over seeds of the intermediate policies after ``run`` practice runs (a seed stopped early by the
 plateau rule keeps its last value). The file holds no timings, so one seed list gives one file, byte for
 byte.
@@ -19,6 +20,7 @@ byte.
 from __future__ import annotations
 
 import json
+import math
 import os
 from collections.abc import Callable
 from pathlib import Path
@@ -36,6 +38,9 @@ __all__ = ["PAPER_SUCCESS_PERCENT", "build_summary", "format_table", "reproduce"
 #: Table 2 of the source: execution percent success on the test set
 PAPER_SUCCESS_PERCENT = {"base": 32, "fb": 88, "fb_h": 92, "m_demo": 80}
 _KEYS = ("success_rate", "pos_error_m", "heading_error_rad", "dataset_size")
+#: the range each statistic lives in; its confidence interval is clipped to it
+_BOUNDS = {"success_rate": (0.0, 1.0), "pos_error_m": (0.0, math.inf), "heading_error_rad": (0.0, math.inf),
+           "dataset_size": (0.0, math.inf)}
 
 
 def _value_at(values: torch.Tensor, mask: torch.Tensor, runs_at: torch.Tensor, run: int) -> torch.Tensor:
@@ -62,6 +67,8 @@ def build_summary(result: TrainResult) -> dict[str, Any]:
     >>> s = build_summary(res)
     >>> s["policies"]["base"]["success_rate"]["per_seed"], s["policies"]["base"]["curve"][0]["success_rate"]
     ([0.0, 1.0], 0.5)
+    >>> s["policies"]["base"]["success_rate"]["ci95"], s["policies"]["base"]["pos_error_m"]["ci95"][0]
+    ([0.0, 1.0], 0.0)
     """
     cfg = result.config
     policies: dict[str, Any] = {}
@@ -70,7 +77,7 @@ def build_summary(result: TrainResult) -> dict[str, Any]:
         mask = result.curve_mask[idx]  # [S, n_eval]
         runs_at = result.curve_run[idx]
         vals = {k: result.curve[k][idx] for k in _KEYS}
-        entry: dict[str, Any] = {k: mean_ci95(vals[k][:, -1]) for k in _KEYS}  # the final evaluation
+        entry: dict[str, Any] = {k: mean_ci95(vals[k][:, -1], _BOUNDS[k]) for k in _KEYS}  # final evaluation
         entry["practice_runs"] = int(result.practice_runs[idx].max())
         points = sorted(set(runs_at[mask].tolist()))
         entry["curve"] = [

@@ -66,6 +66,19 @@ def test_mean_ci95_closed_form():
     assert s["per_seed"] == [1.0, 2.0, 3.0]
 
 
+def test_mean_ci95_bounds_clip_the_interval():
+    half = t_quantile(0.975, 2) * 0.1 / math.sqrt(3)  # sample std of 0.8, 0.9, 1.0 is 0.1
+    s = mean_ci95([0.8, 0.9, 1.0], bounds=(0.0, 1.0))
+    assert s["mean"] == pytest.approx(0.9) and s["per_seed"] == [0.8, 0.9, 1.0]
+    assert s["ci95"] == pytest.approx([0.9 - half, 1.0])  # 0.9 + half > 1 is clipped, the low end is not
+    low = mean_ci95([0.0, 0.1, 0.2], bounds=(0.0, math.inf))["ci95"]
+    assert low == pytest.approx([0.0, 0.1 + half])
+    assert mean_ci95([10.0, 11.0, 12.0], bounds=(0.0, math.inf)) == mean_ci95([10.0, 11.0, 12.0])  # inside
+    assert mean_ci95([2.0], bounds=(0.0, 1.0))["ci95"] == [None, None]
+    with pytest.raises(ValueError, match="low <= high"):
+        mean_ci95([0.5, 0.6], bounds=(1.0, 0.0))
+
+
 def test_mean_ci95_single_seed_has_no_interval():
     assert mean_ci95(torch.tensor([0.25])) == {"mean": 0.25, "ci95": [None, None], "per_seed": [0.25]}
     with pytest.raises(ValueError):

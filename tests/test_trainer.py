@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 import json
+import math
 
 import pytest
 import torch
@@ -11,8 +12,8 @@ from aopi_torch.f3mrp import empty_advice, make_advice
 from aopi_torch.logging import TensorBoardLogger
 from aopi_torch.operators import POSITIONING
 from aopi_torch.regressors import REGRESSORS, FitReport, register
-from aopi_torch.reproduce import reproduce
-from aopi_torch.trainer import Trainer, experiment_names, load_policy, make_teacher, save_result
+from aopi_torch.reproduce import build_summary, reproduce
+from aopi_torch.trainer import Trainer, TrainResult, experiment_names, load_policy, make_teacher, save_result
 
 SMALL = {"num_demos": 3, "num_test_goals": 6, "eval_every": 2, "regressor": "knn", "max_steps": 240}
 
@@ -291,7 +292,7 @@ def test_reproduce_writes_summary_schema_and_figures(tmp_path):
             stat = p[key]
             assert set(stat) == {"mean", "ci95", "per_seed"} and len(stat["per_seed"]) == 2
             lo, hi = stat["ci95"]
-            assert lo <= stat["mean"] <= hi
+            assert 0.0 <= lo <= stat["mean"] <= hi and (key != "success_rate" or hi <= 1.0)
             assert stat["mean"] == pytest.approx(sum(stat["per_seed"]) / 2)
         assert p["practice_runs"] == (0 if name == "base" else 2)
         runs = [c["run"] for c in p["curve"]]
@@ -300,6 +301,26 @@ def test_reproduce_writes_summary_schema_and_figures(tmp_path):
         assert set(p["curve"][0]) == {"run", "success_rate", "pos_error_m", "heading_error_rad", "dataset_size"}
     for fig in ("fig4_final_errors.png", "fig5_intermediate_errors.png", "fig6_dataset_growth.png"):
         assert (tmp_path / fig).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_summary_intervals_are_clipped_to_each_statistics_range():
+    from aopi_torch.metrics import mean_ci95, t_quantile
+
+    cfg = TrainConfig(seeds=[0, 1, 2], variants=["fb"])
+    final = {"success_rate": [0.8, 0.9, 1.0], "pos_error_m": [0.0, 0.1, 0.2],
+             "heading_error_rad": [1.0, 1.1, 1.2], "dataset_size": [0.0, 10.0, 20.0]}
+    curve = {k: torch.tensor(v)[:, None] for k, v in final.items()}
+    res = TrainResult(cfg, [("fb", s) for s in cfg.seeds], torch.zeros(3, 1, dtype=torch.int64), curve,
+                      torch.ones(3, 1, dtype=torch.bool), {}, torch.zeros(3, dtype=torch.int64),
+                      None, None, None, None, None)
+    fb = build_summary(res)["policies"]["fb"]
+    half = t_quantile(0.975, 2) / math.sqrt(3)  # times the sample std (0.1 or 10)
+    assert fb["success_rate"]["ci95"] == pytest.approx([0.9 - 0.1 * half, 1.0])  # 0.9 + 0.1·4.3/√3 > 1
+    assert fb["pos_error_m"]["ci95"] == pytest.approx([0.0, 0.1 + 0.1 * half])
+    assert fb["dataset_size"]["ci95"] == pytest.approx([0.0, 10.0 + 10.0 * half])
+    assert fb["heading_error_rad"] == mean_ci95(curve["heading_error_rad"][:, 0])  # in range: unclipped
+    for key, per_seed in final.items():
+        assert set(fb[key]) == {"mean", "ci95", "per_seed"} and fb[key]["per_seed"] == pytest.approx(per_seed)
 
 
 @pytest.mark.slow
