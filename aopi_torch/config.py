@@ -40,6 +40,9 @@ class TrainConfig:
     num_demos: int = 9
     goals_per_round: int = 1
     num_test_goals: int = 100
+    #: demonstrated goals are drawn uniformly in these ``[[x_lo, x_hi], [y_lo, y_hi], [θ_lo, θ_hi]]``
+    #: (None: ``aopi_torch.envs.DEFAULT_GOAL_BOUNDS``); practice and test goals within the demonstrated ones'
+    goal_bounds: list[list[float]] | None = None
     #: evaluate intermediate policies on the test set every k practice runs (and at run 0 and the end)
     eval_every: int = 10
     #: stop an experiment early once its test success has not improved for this many evaluations (None: off)
@@ -66,6 +69,12 @@ class TrainConfig:
         for name in ("num_demos", "goals_per_round", "num_test_goals", "eval_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.goal_bounds is not None:
+            gb = [[float(v) for v in row] for row in self.goal_bounds]
+            if len(gb) != 3 or any(len(row) != 2 or not row[0] < row[1] for row in gb):
+                raise ValueError(f"goal_bounds must be [[x_lo, x_hi], [y_lo, y_hi], [θ_lo, θ_hi]] with lo < hi, "
+                                 f"got {self.goal_bounds}")
+            self.goal_bounds = gb
         if self.fb_h_demo_runs < 0:
             raise ValueError("fb_h_demo_runs must be >= 0")
         if self.plateau_patience is not None and self.plateau_patience < 1:

@@ -124,13 +124,15 @@ def make_goal_sets(
     num_test: int,
     demo_goals: Callable[[int, torch.Generator], torch.Tensor] | None = None,
     bounds: Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]] | None = None,
+    goal_bounds: Sequence[Sequence[float]] | torch.Tensor | None = None,
 ) -> GoalSets:
     """Draw each seed's demonstration, practice and test goals with its own ``torch.Generator(seed)``.
 
-    ``demo_goals(n, gen) -> [n, 3]`` picks the demonstrated goals (default: uniform within the env's
-    ``DEFAULT_GOAL_BOUNDS``); practice and test goals are drawn uniformly within
+    ``demo_goals(n, gen) -> [n, 3]`` picks the demonstrated goals (default: uniform within ``goal_bounds``
+    ``[3, 2]``, by default the env's ``DEFAULT_GOAL_BOUNDS``); practice and test goals are drawn uniformly within
     ``bounds(demo_goals) -> (low [3], high [3])`` (default: the bounding box of the demonstrated goals — "drawn
-    uniformly within the bounds of the demonstration dataset"). Shapes: see :class:`GoalSets`.
+    uniformly within the bounds of the demonstration dataset"). The test goals come from a stream of their
+    own, so they do not depend on ``num_practice``. Shapes: see :class:`GoalSets`.
 
     >>> gs = make_goal_sets([0, 1], num_demos=9, num_practice=5, num_test=4)
     >>> gs.demo.shape, gs.practice.shape, gs.test.shape
@@ -140,8 +142,10 @@ def make_goal_sets(
     """
     from .envs.goals import DEFAULT_GOAL_BOUNDS, sample_goals
 
+    region = DEFAULT_GOAL_BOUNDS if goal_bounds is None else torch.as_tensor(goal_bounds, dtype=torch.float32)
+
     def default_demo(n: int, gen: torch.Generator) -> torch.Tensor:
-        return sample_goals((n,), bounds=DEFAULT_GOAL_BOUNDS, generator=gen)
+        return sample_goals((n,), bounds=region, generator=gen)
 
     def demo_bounds(d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         return d.min(0).values, d.max(0).values
@@ -155,7 +159,9 @@ def make_goal_sets(
         low, high = (torch.as_tensor(b, dtype=torch.float64) for b in bounds_fn(d))
         demo.append(d)
         practice.append(_uniform_goals(gen, num_practice, low, high))
-        test.append(_uniform_goals(gen, num_test, low, high))
+        # the test set from its own stream: the same goals whatever the number of practice runs
+        test_gen = torch.Generator().manual_seed(mix_seeds([s], salt=7))
+        test.append(_uniform_goals(test_gen, num_test, low, high))
     return GoalSets(torch.stack(demo), torch.stack(practice), torch.stack(test))
 
 
@@ -347,7 +353,7 @@ class Trainer:
         B = config.goals_per_round
         self.goal_sets = goal_sets if goal_sets is not None else make_goal_sets(
             config.seeds, num_demos=config.num_demos, num_practice=max(config.max_runs, 1) * B,
-            num_test=config.num_test_goals,
+            num_test=config.num_test_goals, goal_bounds=config.goal_bounds,
         )
         if self.goal_sets.practice.shape[1] < config.max_runs * B:
             raise ValueError(

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from .features import ACT_DIM, OBS_DIM, positioning_features, wrap_angle
 from .goals import (
+    COMPACT_GOAL_BOUNDS,
     DEFAULT_GOAL_BOUNDS,
     GoalSet,
     GoalSetExhausted,
@@ -16,6 +17,7 @@ from .segway import SegwayEnv, SegwayParams, SegwayState, segway_step
 
 __all__ = [
     "ACT_DIM",
+    "COMPACT_GOAL_BOUNDS",
     "DEFAULT_GOAL_BOUNDS",
     "OBS_DIM",
     "GoalSet",

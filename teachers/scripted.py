@@ -16,8 +16,11 @@ source adds "only those execution points which actually received corrections"; p
 executed action was already about as good as the human's own spread, whose per-point squared error
 is ~0.04 against the good controller, are not worth marking), so segments shrink to the poorly
 performing part. Within ``settle_radius_m`` of the goal position the good controller's action is taken as
-(0, 0) — the pose law's turning there is an artefact of its polar coordinates, and a human at the
-display would say "stop", not "spin". "Reset goal" (operator 0)
+"no translation; turn in place toward the goal heading until within the demonstrator's
+``stop_heading_rad``, then stop" (``settle_turn=True``, the default) — the pose law's bearing there is an
+artefact of its polar coordinates, and a human at the display would say "stop driving, turn", not "spin
+around the goal"; with ``settle_turn=False`` it is (0, 0) ("stop"), which never corrects the final heading
+(FB's test-set heading error then does not improve on Base's). "Reset goal" (operator 0)
 is scored the same way against the good controller for the pose actually reached,
 ``a°_t = ideal_action(pose_t, final_pose)``: ``gain_0 = reset_goal_weight · Σ_Φ ‖(a_t − a*_t)/s‖² −
 ‖(a_t − a°_t)/s‖²`` — the execution was poor for its goal but a good one for where it ended — and only
@@ -121,6 +124,7 @@ class ScriptedTeacher:
         good_theta_rad: float | None = None,
         point_cost: float = 0.05,
         settle_radius_m: float | None = 0.25,
+        settle_turn: bool = True,
         max_advice: int = 3,
         residual_weight: float = 0.0,
         max_segment_fraction: float = 0.25,
@@ -144,6 +148,7 @@ class ScriptedTeacher:
         self.good_theta_rad = good_theta_rad
         self.point_cost = float(point_cost)
         self.settle_radius_m = settle_radius_m
+        self.settle_turn = bool(settle_turn)
         self.max_advice = int(max_advice)
         self.residual_weight = float(residual_weight)
         self.max_segment_fraction = float(max_segment_fraction)
@@ -263,12 +268,21 @@ class ScriptedTeacher:
         return goal if goal.dim() == 4 else goal[:, :, None].expand(E, B, T, 3)
 
     def _ideal(self, pose: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
-        """The good controller's action; (0, 0) within settle_radius_m of the goal position."""
+        """The good controller's action; within settle_radius_m of the goal position: turn in place to the
+        goal heading (settle_turn) or (0, 0)."""
         a = self.demonstrator.ideal_action(pose, goal)
         if self.settle_radius_m is None:
             return a
         near = (pose[..., :2] - goal[..., :2]).norm(dim=-1) < self.settle_radius_m
-        return torch.where(near[..., None], torch.zeros_like(a), a)
+        settle = torch.zeros_like(a)
+        if self.settle_turn:  # no translation; turn in place to the goal heading until aligned
+            dp = getattr(self.demonstrator, "params", None)
+            k = float(getattr(dp, "k_heading", 2.5))
+            w_max = float(getattr(dp, "w_max_radps", float(self.bounds[1][1])))
+            tol = float(getattr(dp, "stop_heading_rad", 0.2))
+            err = wrap_angle(goal[..., 2] - pose[..., 2])
+            settle[..., 1] = torch.where(err.abs() < tol, 0.0, (k * err).clamp(-w_max, w_max))
+        return torch.where(near[..., None], settle, a)
 
     def _failed(self, final_pose: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
         e_xy = (final_pose[..., :2] - goal[..., :2]).norm(dim=-1)
@@ -311,4 +325,5 @@ class ScriptedTeacher:
             "point_cost": self.point_cost, "max_advice": self.max_advice,
             "max_segment_fraction": self.max_segment_fraction, "advise_successes": self.advise_successes,
             "good_xy_m": self.good_xy_m, "good_theta_rad": self.good_theta_rad,
+            "settle_radius_m": self.settle_radius_m, "settle_turn": self.settle_turn,
         }

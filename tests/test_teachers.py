@@ -209,3 +209,24 @@ def test_recorded_demonstrations_from_a_demonstration_file(tmp_path):
     assert teacher.demonstrate(goals[2:].reshape(1, 2, 3))["valid"][0].sum(-1).tolist() == [7, 5]
     with pytest.raises(ValueError, match="recorded ones left"):
         teacher.demonstrate(goals[:1].reshape(1, 1, 3))
+
+
+def test_advisor_asks_a_robot_parked_at_the_goal_with_the_wrong_heading_to_turn():
+    T = 40
+    pose = torch.tensor([2.9, 0.0, 0.0]).expand(1, 1, T + 1, 3).clone()  # parked 0.1 m short, heading 0
+    goal = torch.tensor([3.0, 0.0, 1.2]).expand(1, 1, T, 3)  # target heading 1.2 rad to the left
+    ro = TensorDict({
+        "observation": positioning_features(pose[:, :, :T], goal), "action": torch.zeros(1, 1, T, 2),
+        "pose": pose[:, :, :T], "odom": pose[:, :, :T].clone(), "goal": goal.clone(),
+        "time_s": (torch.arange(T) / 30.0).expand(1, 1, T).clone(), "valid": torch.ones(1, 1, T, dtype=torch.bool),
+        "next": TensorDict({"pose": pose[:, :, 1:]}, batch_size=[1, 1, T]),
+    }, batch_size=[1, 1, T])
+    adv = advisor().advise(ro, run=0)
+    assert adv.batch_size[0] >= 1
+    fix = corrections(ro, adv, run=1, bounds=BOUNDS)
+    act = fix["action"][fix["mask"]]
+    assert act.shape[0] > 0
+    assert bool((act[:, 1] > 0).all()), f"every corrected point turns counter-clockwise: {act[:, 1]}"
+    assert bool((act[:, 0].abs() < 1e-6).all()), "and does not drive"
+    # the older rule (stop within the settle radius) sees nothing to correct in a stopped robot
+    assert advisor(settle_turn=False).advise(ro, run=0).batch_size[0] == 0

@@ -323,6 +323,33 @@ def test_summary_intervals_are_clipped_to_each_statistics_range():
         assert set(fb[key]) == {"mean", "ci95", "per_seed"} and fb[key]["per_seed"] == pytest.approx(per_seed)
 
 
+def test_goal_bounds_set_where_demonstrations_practice_and_test_goals_lie():
+    from aopi_torch.envs import COMPACT_GOAL_BOUNDS, DEFAULT_GOAL_BOUNDS
+    from aopi_torch.trainer import make_goal_sets
+
+    for region in (None, COMPACT_GOAL_BOUNDS.tolist(), [[0.5, 1.0], [2.0, 2.5], [-0.2, 0.3]]):
+        cfg = TrainConfig(seeds=[3, 4], goal_bounds=region)
+        b = torch.tensor(region) if region is not None else DEFAULT_GOAL_BOUNDS
+        gs = Trainer(cfg, path_figures=False).goal_sets
+        for goals in (gs.demo, gs.practice, gs.test):
+            assert bool((goals >= b[:, 0] - 1e-6).all() & (goals <= b[:, 1] + 1e-6).all())
+        # practice and test goals lie within the demonstrated goals' bounding box
+        lo, hi = gs.demo.amin(1, keepdim=True), gs.demo.amax(1, keepdim=True)
+        assert bool(((gs.test >= lo - 1e-6) & (gs.test <= hi + 1e-6)).all())
+    assert TrainConfig.from_dict(TrainConfig(goal_bounds=[[1, 2], [0, 1], [0, 1]]).to_dict()).goal_bounds == [
+        [1.0, 2.0], [0.0, 1.0], [0.0, 1.0]]
+    # the test set does not depend on how many practice goals were drawn before it
+    a = make_goal_sets([5], num_demos=9, num_practice=3, num_test=20)
+    c = make_goal_sets([5], num_demos=9, num_practice=60, num_test=20)
+    assert torch.equal(a.test, c.test) and torch.equal(a.practice, c.practice[:, :3])
+
+
+@pytest.mark.parametrize("bad", [[[1, 2], [0, 1]], [[2, 1], [0, 1], [0, 1]], [[1, 2], [0, 1], [0]]])
+def test_bad_goal_bounds_are_refused(bad):
+    with pytest.raises(ValueError, match="goal_bounds"):
+        TrainConfig(goal_bounds=bad)
+
+
 @pytest.mark.slow
 def test_feedback_beats_base_by_20_points_over_3_seeds():
     cfg = TrainConfig(seeds=[0, 1, 2], variants=["base", "fb"], num_test_goals=100, eval_every=100)

@@ -48,7 +48,7 @@ def run(args: argparse.Namespace) -> int:
     cfg = saved.config
     n = args.test_goals or cfg.num_test_goals
     seeds = sorted({int(x["seed"]) for x in saved.experiments}) if args.test_seed is None else [args.test_seed]
-    gs = make_goal_sets(seeds, num_demos=cfg.num_demos, num_practice=1, num_test=n)
+    gs = make_goal_sets(seeds, num_demos=cfg.num_demos, num_practice=1, num_test=n, goal_bounds=cfg.goal_bounds)
     which = [seeds.index(int(x["seed"])) if args.test_seed is None else 0 for x in saved.experiments]
     goals = gs.test[torch.tensor(which)]
     errs, _ = evaluate_policy(saved.regressor, goals, seed=args.env_seed, max_steps=cfg.max_steps)
