@@ -325,6 +325,7 @@ def test_summary_intervals_are_clipped_to_each_statistics_range():
 
 def test_goal_bounds_set_where_demonstrations_practice_and_test_goals_lie():
     from aopi_torch.envs import COMPACT_GOAL_BOUNDS, DEFAULT_GOAL_BOUNDS
+
     from aopi_torch.trainer import make_goal_sets
 
     for region in (None, COMPACT_GOAL_BOUNDS.tolist(), [[0.5, 1.0], [2.0, 2.5], [-0.2, 0.3]]):
