@@ -20,7 +20,9 @@ performing part. Within ``settle_radius_m`` of the goal position the good contro
 ``stop_heading_rad``, then stop" (``settle_turn=True``, the default) — the pose law's bearing there is an
 artefact of its polar coordinates, and a human at the display would say "stop driving, turn", not "spin
 around the goal"; with ``settle_turn=False`` it is (0, 0) ("stop"), which never corrects the final heading
-(FB's test-set heading error then does not improve on Base's). "Reset goal" (operator 0)
+(FB's test-set heading error then does not improve on Base's). The default radius, 0.5 m (half the
+success radius), beat 0.25 m in the reproduction: FB 89.8 % vs 84.8 % success and 0.33 vs 0.53 rad
+heading error on seeds 0-4, 87.5 % vs 83.7 % on seeds 5-10. "Reset goal" (operator 0)
 is scored the same way against the good controller for the pose actually reached,
 ``a°_t = ideal_action(pose_t, final_pose)``: ``gain_0 = reset_goal_weight · Σ_Φ ‖(a_t − a*_t)/s‖² −
 ‖(a_t − a°_t)/s‖²`` — the execution was poor for its goal but a good one for where it ended — and only
@@ -123,7 +125,7 @@ class ScriptedTeacher:
         good_xy_m: float | None = None,
         good_theta_rad: float | None = None,
         point_cost: float = 0.05,
-        settle_radius_m: float | None = 0.25,
+        settle_radius_m: float | None = 0.5,
         settle_turn: bool = True,
         max_advice: int = 3,
         residual_weight: float = 0.0,

@@ -60,7 +60,8 @@ def test_advisor_finds_the_segment_that_drove_too_slowly():
     act = ideal.clone()
     act[20:, 0] = ideal[20:, 0] - 0.2  # the second half drove 0.2 m/s too slowly (= Δv of op 5 here)
     ro["action"] = act[None, None]
-    adv = advisor(max_advice=1, max_segment_fraction=1.0, point_cost=0.0).advise(ro, run=0)
+    # (no settle zone: the path ends 0.2 m short of the goal, where the advisor would say "turn, don't drive")
+    adv = advisor(max_advice=1, max_segment_fraction=1.0, point_cost=0.0, settle_radius_m=None).advise(ro, run=0)
     assert adv["operator"].tolist() == [5] and adv["param"].tolist() == [1]  # smooth transl. speed, inc
     assert (adv["start"].item(), adv["stop"].item()) == (20, 40)
 
@@ -71,8 +72,8 @@ def test_advisor_marks_no_points_whose_correction_does_not_earn_the_point_cost()
     act = ideal.clone()
     act[20:, 0] = ideal[20:, 0] - 0.1  # per-point squared error (0.1 / 0.75)² ≈ 0.018 < point_cost 0.05
     ro["action"] = act[None, None]
-    assert advisor(point_cost=0.0).advise(ro, run=0).batch_size[0] > 0
-    assert advisor(point_cost=0.05).advise(ro, run=0).batch_size[0] == 0
+    assert advisor(point_cost=0.0, settle_radius_m=None).advise(ro, run=0).batch_size[0] > 0
+    assert advisor(point_cost=0.05, settle_radius_m=None).advise(ro, run=0).batch_size[0] == 0
 
 
 def test_advisor_leaves_executions_that_ended_well_alone():
