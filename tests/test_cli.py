@@ -7,7 +7,7 @@ import torch
 
 from aopi_torch import Dataset
 from aopi_torch.cli import main
-from aopi_torch.cli.reproduce import parse_practice_runs, parse_seeds
+from aopi_torch.cli.reproduce import parse_goal_bounds, parse_practice_runs, parse_seeds
 
 SMALL = ["--demos", "3", "--test-goals", "5", "--eval-every", "2", "--regressor", "knn", "--max-steps", "240",
          "--quiet", "--no-path-figures"]
@@ -31,6 +31,8 @@ def test_seed_and_practice_run_parsing():
     assert parse_seeds("3,7,11") == [3, 7, 11]
     assert parse_seeds("7,") == [7]
     assert parse_practice_runs("fb=60,fb_h=59,m_demo=51") == {"fb": 60, "fb_h": 59, "m_demo": 51}
+    assert parse_goal_bounds("1,6,-3,3,-1,1") == [[1.0, 6.0], [-3.0, 3.0], [-1.0, 1.0]]
+    assert parse_goal_bounds("compact")[0] == [1.0, 3.5] and parse_goal_bounds("default") is None
 
 
 @pytest.mark.parametrize(
@@ -41,6 +43,8 @@ def test_seed_and_practice_run_parsing():
         (["reproduce", "--seeds", "3,3"], "distinct"),
         (["reproduce", "--practice-runs", "fx=3"], "unknown variant"),
         (["reproduce", "--test-goals", "0"], "positive integer"),
+        (["reproduce", "--goal-bounds", "1,6,3,-3,0,1"], "lo < hi"),
+        (["reproduce", "--goal-bounds", "1,2,3"], "--goal-bounds takes"),
         (["train", "--variant", "nope"], "invalid choice"),
     ],
 )

@@ -12,6 +12,7 @@ __all__ = [
     "add_experiment_args",
     "add_parser",
     "config_from_args",
+    "parse_goal_bounds",
     "parse_practice_runs",
     "parse_seeds",
     "progress_callback",
@@ -76,6 +77,31 @@ def parse_practice_runs(text: str) -> dict[str, int]:
     return out
 
 
+def parse_goal_bounds(text: str) -> list[list[float]] | None:
+    """``"1,6,-3,3,-1.57,1.57"`` → ``[[1, 6], [-3, 3], [-1.57, 1.57]]`` (x, y, θ lows and highs);
+    ``"compact"`` → the smaller workspace of earlier releases; ``"default"`` → None.
+
+    >>> parse_goal_bounds("1,3.5,-1.5,1.5,-1,1")
+    [[1.0, 3.5], [-1.5, 1.5], [-1.0, 1.0]]
+    """
+    text = text.strip().lower()
+    if text == "default":
+        return None
+    if text == "compact":
+        from ..envs.goals import COMPACT_GOAL_BOUNDS
+
+        return COMPACT_GOAL_BOUNDS.tolist()
+    try:
+        v = [float(t) for t in text.split(",")]
+    except ValueError:
+        v = []
+    if len(v) != 6 or not (v[0] < v[1] and v[2] < v[3] and v[4] < v[5]):
+        raise argparse.ArgumentTypeError(
+            f"--goal-bounds takes x_lo,x_hi,y_lo,y_hi,th_lo,th_hi (lo < hi), 'compact' or 'default', got {text!r}"
+        )
+    return [v[0:2], v[2:4], v[4:6]]
+
+
 def _positive(text: str) -> int:
     try:
         n = int(text)
@@ -101,6 +127,9 @@ def add_experiment_args(p: argparse.ArgumentParser, *, default_seeds: str) -> No
                    help="evaluate intermediate policies every K practice runs (default 10)")
     p.add_argument("--demos", type=_positive, default=9, metavar="N",
                    help="demonstrations in the demonstration phase (default 9)")
+    p.add_argument("--goal-bounds", type=parse_goal_bounds, default=None, metavar="X0,X1,Y0,Y1,T0,T1",
+                   help="workspace the demonstrated goals are drawn in, m and rad (default 1,6,-3,3,-pi/2,pi/2; "
+                   "'compact' = 1,3.5,-1.5,1.5,-pi/2,pi/2); practice and test goals lie within the demonstrated ones")
     p.add_argument("--plateau-patience", type=_positive, default=None, metavar="P",
                    help="stop an experiment once its test success has not improved for P evaluations")
     p.add_argument("--max-steps", type=_positive, default=None, metavar="T",
@@ -124,7 +153,7 @@ def config_from_args(args: argparse.Namespace, *, variants: list[str], practice_
         seeds=args.seeds, variants=variants, practice_runs=practice_runs, num_demos=args.demos,
         goals_per_round=args.goals_per_round, num_test_goals=args.test_goals, eval_every=args.eval_every,
         plateau_patience=args.plateau_patience, regressor=args.regressor, teacher=teacher,
-        max_steps=args.max_steps,
+        max_steps=args.max_steps, goal_bounds=args.goal_bounds,
     )
 
 
