@@ -358,3 +358,21 @@ def test_feedback_beats_base_by_20_points_over_3_seeds():
     base = result.final["success_rate"][result.index("base")].mean()
     fb = result.final["success_rate"][result.index("fb")].mean()
     assert float(fb - base) >= 0.20, f"fb {float(fb):.0%} vs base {float(base):.0%}"
+
+
+@pytest.mark.slow
+def test_reproduction_improvement_policies_beat_base_and_feedback_datasets_stay_smaller():
+    cfg = TrainConfig(seeds=[0, 1, 2], num_test_goals=100, eval_every=100)
+    result = Trainer(cfg, path_figures=False).run()
+
+    def mean(key, variant):
+        return float(result.final[key][result.index(variant)].mean())
+
+    base = mean("success_rate", "base")
+    for v in ("fb", "fb_h", "m_demo"):
+        assert mean("success_rate", v) >= base + 0.20, f"{v} {mean('success_rate', v):.0%} vs base {base:.0%}"
+    assert mean("dataset_size", "fb") < mean("dataset_size", "m_demo")
+    assert mean("dataset_size", "fb_h") < mean("dataset_size", "m_demo")
+    # feedback and more demonstration both cut the position error to a fraction of Base's
+    for v in ("fb", "fb_h", "m_demo"):
+        assert mean("pos_error_m", v) < 0.5 * mean("pos_error_m", "base")
