@@ -229,6 +229,7 @@ def run(args: argparse.Namespace) -> int:
           f"fig6_dataset_growth.png")
     if not args.no_tensorboard:
         print(f"TensorBoard: tensorboard --logdir {args.logdir}  ({len(result.experiments)} runs)")
-    print(f"{len(result.experiments)} experiments ({len(config.seeds)} seeds × {len(variants)} policies) "
+    n_s, n_v = len(config.seeds), len(variants)
+    print(f"{len(result.experiments)} experiments ({n_s} seed{'s' * (n_s != 1)} × {n_v} polic{'ies' if n_v != 1 else 'y'}) "
           f"in {seconds:.1f} s")
     return 0
