@@ -29,7 +29,7 @@ def test_readme_example_runs(index, tmp_path, monkeypatch, capsys):
     code = python_blocks()[index]
     scope: dict = {"__name__": "readme_example"}
     try:
-        exec(compile(code, f"README.md python block {index}", "exec"), scope)  # noqa: S102 (the README, on purpose)
+        exec(compile(code, f"README.md python block {index}", "exec"), scope)  # noqa: S102
     finally:
         if "mean_action" in REGRESSORS:  # registered by the regressor example
             REGRESSORS.remove("mean_action")
