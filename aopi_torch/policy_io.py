@@ -1,7 +1,9 @@
 """Saving a trained batch and loading it back for evaluation (``aopi train --out DIR``, ``aopi eval DIR``).
 
-A run folder holds ``config.json``, ``experiments.json``, ``dataset/`` (Dataset memmap + manifest) and
-``regressor.pt`` (the regressor's ``state_dict``): state and config, never pickled objects. Loading
+A run folder holds ``config.json``, ``experiments.json``, ``dataset/`` (Dataset memmap + manifest),
+``regressor.pt`` (the regressor's ``state_dict``) and ``regressor.json`` (its registry name and class, so a
+run trained with a factory is not silently loaded into the registry's regressor): state and config, never
+pickled objects. Loading
 rebuilds the regressor from ``config.regressor`` (a registry name) or from a factory the caller passes.
 """
 
@@ -44,7 +46,13 @@ def save_result(result: TrainResult, out_dir: str | Path) -> Path:
          for (v, s), n in zip(result.experiments, result.practice_runs.tolist())], indent=2) + "\n")
     result.dataset.save(out / "dataset")
     torch.save(result.regressor.state_dict(), out / "regressor.pt")
+    (out / "regressor.json").write_text(json.dumps({"name": result.config.regressor,
+                                                    "class": _class_path(result.regressor)}, indent=2) + "\n")
     return out
+
+
+def _class_path(obj: Any) -> str:
+    return f"{type(obj).__module__}.{type(obj).__qualname__}"
 
 
 @dataclass
@@ -88,6 +96,13 @@ def load_policy(run_dir: str | Path, *, regressor: Callable[[], Regressor] | Non
                          f"lists {len(experiments)}")
     state = torch.load(d / "regressor.pt", weights_only=True)
     reg = regressor() if regressor is not None else make(config.regressor, **config.regressor_kwargs)
+    meta = d / "regressor.json"  # absent in runs saved by earlier versions
+    if meta.exists():
+        trained = json.loads(meta.read_text()).get("class")
+        if trained is not None and trained != _class_path(reg):
+            raise ValueError(f"{d}: the policy was trained with {trained}, not {_class_path(reg)} "
+                             "(a factory passed to the Trainer is not recorded by name); load with "
+                             "load_policy(run_dir, regressor=<factory>)")
     reg.load_state_dict(state)
     return SavedPolicy(config, experiments, dataset, reg)
 

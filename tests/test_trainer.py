@@ -280,6 +280,18 @@ def test_load_policy_factory_replaces_the_registry(tmp_path, small_run):
     assert torch.equal(saved.regressor.predict(obs), small_run.regressor.predict(obs))
 
 
+def test_a_run_trained_with_a_factory_is_not_loaded_into_the_registry_regressor(tmp_path):
+    cfg = TrainConfig(seeds=[0], variants=["base"], **SMALL)  # config.regressor names knn ...
+    result = Trainer(cfg, regressor=MeanAction, path_figures=False).run()  # ... but MeanAction was trained
+    save_result(result, tmp_path)
+    with pytest.raises(ValueError, match="trained with .*MeanAction") as err:
+        policy_io.load_policy(tmp_path)
+    assert "\n" not in str(err.value)
+    saved = policy_io.load_policy(tmp_path, regressor=MeanAction)
+    obs = torch.zeros(1, 4, 3)
+    assert torch.equal(saved.regressor.predict(obs), result.regressor.predict(obs))
+
+
 def test_reproduce_writes_summary_schema_and_figures(tmp_path):
     cfg = TrainConfig(seeds=[0, 1], practice_runs={"fb": 2, "fb_h": 2, "m_demo": 2}, fb_h_demo_runs=1, **SMALL)
     summary, _ = reproduce(cfg, out_dir=tmp_path, path_figures=False)
