@@ -20,6 +20,7 @@ The recording is the robot's: ``observation`` from its own odometry, ``action`` 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 from aopi_torch.envs.features import wrap_angle
@@ -124,6 +125,14 @@ class Demonstrator:
             self.rng.seed()
         else:
             self.rng.manual_seed(seed)
+
+    def rng_state(self) -> dict[str, Any]:
+        """The state of the demonstrator's generator (for an exact resume)."""
+        return {"rng": self.rng.get_state()}
+
+    def set_rng_state(self, state: dict[str, Any]) -> None:
+        """Restore what :meth:`rng_state` returned."""
+        self.rng.set_state(state["rng"])
 
     def _limits(self) -> tuple[float, float, float]:
         p, r = self.params, self.robot

@@ -63,6 +63,15 @@ class RecordedTeacher:
         """Practice runs that hold advice, sorted."""
         return sorted(self._by_run)
 
+    def rng_state(self) -> dict[str, Any]:
+        """Where the replay stands (the next recorded demonstration), for an exact resume; the advice
+        is looked up by run and holds no state."""
+        return {"next_demo": self._next_demo}
+
+    def set_rng_state(self, state: dict[str, Any]) -> None:
+        """Restore what :meth:`rng_state` returned."""
+        self._next_demo = int(state["next_demo"])
+
     def advise(self, rollout: TensorDict, *, run: int) -> TensorDict:
         """The recorded advice of practice run ``run`` for this rollout ``[E, B, T]`` (``Advice [K]``)."""
         recs = self._by_run.get(int(run), [])

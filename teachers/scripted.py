@@ -318,6 +318,19 @@ class ScriptedTeacher:
         new_stop = torch.maximum(stop + shift[:, 1], new_start + 1).clamp(max=length)
         return choice, new_start, new_stop
 
+    def rng_state(self) -> dict[str, Any]:
+        """The states of the advisor's generator and its demonstrator's (for an exact resume)."""
+        get = getattr(self.demonstrator, "rng_state", None)
+        if get is None:
+            raise TypeError(f"demonstrator {type(self.demonstrator).__name__} has no rng_state(): "
+                             "its random stream cannot be checkpointed")
+        return {"generator": self.generator.get_state(), "demonstrator": get()}
+
+    def set_rng_state(self, state: dict[str, Any]) -> None:
+        """Restore what :meth:`rng_state` returned."""
+        self.generator.set_state(state["generator"])
+        self.demonstrator.set_rng_state(state["demonstrator"])  # type: ignore[attr-defined]
+
     def state(self) -> dict[str, Any]:
         """The advisor's settings (for a run's config record)."""
         return {

@@ -629,7 +629,8 @@ class KernelRegressor:
         return per_exp if bool(batched) else float(per_exp[0])
 
     def state_dict(self) -> dict[str, Any]:
-        """Config plus tensors (Σ⁻¹ and the fitted data, so ``predict`` works after loading)."""
+        """Config plus tensors (Σ⁻¹ and the fitted data, so ``predict`` works after loading; the sampled-LOO
+        generator's state, so a re-fit after loading draws what it would have drawn)."""
         config = {
             "per_output": self.per_output,
             "max_iter": self.max_iter,
@@ -640,7 +641,8 @@ class KernelRegressor:
             "num_threads": self.num_threads,
             "seed": self.seed,
         }
-        state: dict[str, Any] = {"kind": "kernel", "config": config, "batched": self._batched}
+        state: dict[str, Any] = {"kind": "kernel", "config": config, "batched": self._batched,
+                                 "generator": self._generator.get_state()}
         if self._log_s is not None:
             state.update(log_s=self._log_s.clone(), obs=self._x, act=self._y, lengths=self._len)
         return state
@@ -653,6 +655,8 @@ class KernelRegressor:
         cfg["inv_bandwidth_bounds"] = tuple(cfg["inv_bandwidth_bounds"])
         self.__init__(**cfg)  # type: ignore[misc]
         self._batched = bool(state["batched"])
+        if "generator" in state:  # absent in states saved before it was recorded
+            self._generator.set_state(torch.as_tensor(state["generator"]))
         if "log_s" in state:
             log_s, x, y, n = (torch.as_tensor(state[k]) for k in ("log_s", "obs", "act", "lengths"))
             e = x.shape[0]
