@@ -129,6 +129,16 @@ class TensorBoardLogger:
             for k, v in met.items():
                 w.add_scalar(k, v)
 
+    def purge_from(self, step: int) -> None:
+        """Tell TensorBoard to discard what earlier sessions logged at ``step`` and later (a resumed run
+        logs those steps again): the ``SessionLog.START`` event ``SummaryWriter(purge_step=...)`` writes."""
+        if not self._writers:
+            return
+        from tensorboard.compat.proto.event_pb2 import Event, SessionLog
+
+        for w in self._writers:
+            w._get_file_writer().add_event(Event(step=int(step), session_log=SessionLog(status=SessionLog.START)))
+
     def flush(self) -> None:
         for w in self._writers:
             w.flush()
