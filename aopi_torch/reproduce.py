@@ -129,18 +129,22 @@ def reproduce(
     regressor: str | Callable[[], Any] | None = None,
     callback: Callable[[RoundInfo], None] | None = None,
     path_figures: bool = True,
+    checkpoint_dir: str | os.PathLike | None = None,
+    checkpoint_every: int = 1,
+    resume: bool = False,
 ) -> tuple[dict[str, Any], TrainResult]:
     """Run every (variant, seed) of ``config`` in one batch; write ``summary.json`` and the figures.
 
     out_dir: where ``summary.json``, ``fig4_final_errors.png``, ``fig5_intermediate_errors.png`` and
     ``fig6_dataset_growth.png`` go (None: nothing written); logdir: TensorBoard root, one run folder per
-    experiment (None: no TensorBoard). Returns ``(summary, result)``.
+    experiment (None: no TensorBoard); checkpoint_dir, checkpoint_every, resume: as in
+    :meth:`Trainer.run` (a resumed run writes the same ``summary.json``). Returns ``(summary, result)``.
     """
     names = experiment_names(config.variants, config.seeds)
     with TensorBoardLogger(logdir, names) as logger:
         trainer = Trainer(config, teacher=teacher, regressor=regressor, logger=logger, callback=callback,
                           path_figures=path_figures)
-        result = trainer.run()
+        result = trainer.run(checkpoint_dir=checkpoint_dir, checkpoint_every=checkpoint_every, resume=resume)
     summary = build_summary(result)
     if out_dir is not None:
         from .figures import save_summary_figures

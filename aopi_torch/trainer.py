@@ -37,6 +37,7 @@ which other seeds share its batch (a batch is reproducible as a whole).
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -45,6 +46,7 @@ from typing import Any
 import torch
 from tensordict import TensorDict
 
+from .checkpoint import RunState
 from .config import TrainConfig
 from .dataset import Dataset, Source
 from .experiments import GoalSets, experiment_names, make_goal_sets, mix_seeds  # re-exported
@@ -86,7 +88,9 @@ class RoundInfo:
     evaluated: bool
     success_rate: torch.Tensor | None = None
     seconds: float = 0.0
-    phase: str = "practice"  # "demo" (run 0), "practice", or "final" (the last evaluation)
+    #: "demo" (run 0), "practice", "final" (the last evaluation), or "resume" (a run restored from a
+    #: checkpoint: ``run`` rounds are done, ``active`` the experiments still practising, ``added`` zeros)
+    phase: str = "practice"
 
 
 @dataclass
@@ -160,6 +164,20 @@ class CombinedTeacher:
 
     def demonstrate(self, goals: torch.Tensor) -> TensorDict:
         return self.demonstrator.demonstrate(goals)
+
+    def rng_state(self) -> dict[str, Any]:
+        """Both parts' ``rng_state()`` (a part without one is refused: it could not be resumed)."""
+        out = {}
+        for name, part in (("advisor", self.advisor), ("demonstrator", self.demonstrator)):
+            if part is not None and not callable(getattr(part, "rng_state", None)):
+                raise TypeError(f"{name} {type(part).__name__} has no rng_state(): it cannot be checkpointed")
+            out[name] = None if part is None else part.rng_state()
+        return out
+
+    def set_rng_state(self, state: dict[str, Any]) -> None:
+        for name, part in (("advisor", self.advisor), ("demonstrator", self.demonstrator)):
+            if part is not None:
+                part.set_rng_state(state[name])
 
 
 def make_teacher(
@@ -366,8 +384,18 @@ class Trainer:
             log.images("eval/ground_paths", imgs, run, mask=who)
 
     # ---------------------------------------------------------------------------------------- run
-    def run(self) -> TrainResult:
-        """Demonstration phase, then practice rounds with evaluations; returns a :class:`TrainResult`."""
+    def run(
+        self, *, checkpoint_dir: str | os.PathLike[str] | None = None, checkpoint_every: int = 1,
+        resume: bool = False,
+    ) -> TrainResult:
+        """Demonstration phase, then practice rounds with evaluations; returns a :class:`TrainResult`.
+
+        checkpoint_dir: write a checkpoint there after the demonstrations, every ``checkpoint_every``
+        practice rounds and the last one (:mod:`aopi_torch.checkpoint`; without ``resume`` an old one is
+        replaced). resume: continue from the checkpoint in ``checkpoint_dir`` when there is one (else start
+        fresh); the result is bit-identical to an uninterrupted run's. A resumed run calls the callback
+        once with ``phase="resume"`` (``run`` = rounds restored) and logs only the rounds after it.
+        """
         t_start = time.perf_counter()
         cfg, E = self.config, self.E
         B = cfg.goals_per_round
@@ -376,60 +404,73 @@ class Trainer:
         is_fbh = torch.tensor([v == "fb_h" for v in variant])
         is_md = torch.tensor([v == "m_demo" for v in variant])
         R = int(self.runs.max()) if E else 0
-        n_src = len(Source)
         n_ops = len(self.operators)
+        ckpt = None
+        if checkpoint_dir is not None:
+            from .checkpoint import Checkpointer
 
-        # about 150 steps per execution; the Dataset doubles its capacity if this is short
-        self.dataset = Dataset(E, capacity=160 * (cfg.num_demos + R * B))
-        self.regressor = self._make_regressor()
-        sizes = torch.zeros(E, R + 1, dtype=torch.int64)
-        added = torch.zeros(E, R + 1, n_src, dtype=torch.int64)
-        op_counts = torch.zeros(E, R + 1, n_ops, dtype=torch.int64)
+            ckpt = Checkpointer(checkpoint_dir, self, every=checkpoint_every)
+        elif resume:
+            raise ValueError("resume=True needs a checkpoint_dir")
+        st = ckpt.restore() if ckpt is not None and resume else None
+        resumed = st is not None
 
-        # demonstration phase (Algorithm 1, lines 1-2): each seed's demonstrations, shared by its variants
-        demo = self.teacher.demonstrate(self.goal_sets.demo)
-        self._append_demos(demo, torch.ones(E, dtype=torch.bool), source=Source.DEMO, run=0)
-        mse = self._fit()
-        sizes[:, 0] = self.dataset.length
-        added[:, 0] = self.dataset.counts_by_source()
-        self._log_round(0, torch.ones(E, dtype=torch.bool), added[:, 0], op_counts[:, 0], mse)
+        if st is None:
+            # about 150 steps per execution; the Dataset doubles its capacity if this is short
+            self.dataset = Dataset(E, capacity=160 * (cfg.num_demos + R * B))
+            self.regressor = self._make_regressor()
+            st = RunState.start(E, R + 1, len(Source), n_ops)
+            # demonstration phase (Algorithm 1, lines 1-2): each seed's demonstrations, shared by its variants
+            demo = self.teacher.demonstrate(self.goal_sets.demo)
+            self._append_demos(demo, torch.ones(E, dtype=torch.bool), source=Source.DEMO, run=0)
+            mse = self._fit()
+            st.sizes[:, 0] = self.dataset.length
+            st.added[:, 0] = self.dataset.counts_by_source()
+            self._log_round(0, torch.ones(E, dtype=torch.bool), st.added[:, 0], st.operator_counts[:, 0], mse)
 
         test_goals = self.goal_sets.test[self.seed_index]  # [E, N, 3]
-        practice_env = self._env([E, B], salt=0) if R > 0 else None
-        eval_env = self._env([E, test_goals.shape[1]], salt=1)
-
-        curve_vals: list[dict[str, torch.Tensor]] = []
-        curve_who: list[torch.Tensor] = []
-        curve_run: list[torch.Tensor] = []
-        done_runs = torch.zeros(E, dtype=torch.int64)
-        stopped = torch.zeros(E, dtype=torch.bool)
-        since_best = torch.zeros(E, dtype=torch.int64)
+        envs = {"practice": self._env([E, B], salt=0) if R > 0 else None,
+                "eval": self._env([E, test_goals.shape[1]], salt=1)}
+        for name, rng_state in st.env_rng.items():
+            envs[name].rng.set_state(rng_state)
+        sizes, added, op_counts, done_runs = st.sizes, st.added, st.operator_counts, st.done_runs
 
         def evaluate(who: torch.Tensor) -> dict[str, torch.Tensor]:
-            errs, ro = self._evaluate(eval_env, test_goals)
+            errs, ro = self._evaluate(envs["eval"], test_goals)
             scores = errs.mean(-1)
             scores["dataset_size"] = self.dataset.length.to(torch.float32)
-            curve_vals.append({k: v.clone() for k, v in scores.items()})
-            curve_who.append(who.clone())
-            curve_run.append(done_runs.clone())
+            st.curve.append({k: v.clone() for k, v in scores.items()})
+            st.curve_mask.append(who.clone())
+            st.curve_run.append(done_runs.clone())
             self._log_eval(done_runs, scores, who, ro, errs, test_goals)
             return scores
 
+        def checkpoint() -> None:
+            if ckpt is not None and ckpt.due(st.round, R):
+                st.seconds += time.perf_counter() - t_start
+                ckpt.save(st, envs)
+                st.seconds -= time.perf_counter() - t_start
+
         all_e = torch.ones(E, dtype=torch.bool)
-        scores = evaluate(all_e)
-        best = scores["success_rate"].clone()
-        if self.callback:
-            self.callback(RoundInfo(0, all_e, self.dataset.length.clone(), added[:, 0].sum(-1), mse, True,
-                                    scores["success_rate"], time.perf_counter() - t_start, phase="demo"))
+        if resumed:
+            self.logger.purge_from(st.round + 1)
+            if self.callback:
+                self.callback(RoundInfo(st.round, ~st.stopped & (self.runs > st.round), self.dataset.length.clone(),
+                                        torch.zeros(E, dtype=torch.int64), None, False, phase="resume"))
+        else:
+            scores = evaluate(all_e)
+            st.best = scores["success_rate"].clone()
+            checkpoint()
+            if self.callback:
+                self.callback(RoundInfo(0, all_e, self.dataset.length.clone(), added[:, 0].sum(-1), mse, True,
+                                        scores["success_rate"], time.perf_counter() - t_start, phase="demo"))
 
         ops = self.operators
-        last_round = 0
-        for r in range(1, R + 1):
+        for r in range(st.round + 1, R + 1):
             t_round = time.perf_counter()
-            active = (self.runs >= r) & ~stopped
+            active = (self.runs >= r) & ~st.stopped
             if not bool(active.any()):
                 break
-            last_round = r
             fb_mode = active & (is_fb | (is_fbh & (r > cfg.fb_h_demo_runs)))
             demo_mode = active & (is_md | (is_fbh & (r <= cfg.fb_h_demo_runs)))
             before = self.dataset.counts_by_source()
@@ -438,7 +479,7 @@ class Trainer:
             if bool(fb_mode.any()):
                 # execute (lines 4-9) the experiments that get feedback, then advise (line 10)
                 sub = fb_mode.nonzero().flatten()
-                ro = self._rollout(practice_env, goals_s[self.seed_index[sub]], experiments=sub)
+                ro = self._rollout(envs["practice"], goals_s[self.seed_index[sub]], experiments=sub)
                 advice = self.teacher.advise(ro, run=r)  # exp indexes into sub
                 if advice.batch_size[0] > 0:
                     from .f3mrp import corrections
@@ -476,16 +517,19 @@ class Trainer:
             if evaluated:
                 scores = evaluate(active)
                 if cfg.plateau_patience is not None:
-                    improved = scores["success_rate"] > best + 1e-9
-                    best = torch.where(active & improved, scores["success_rate"], best)
-                    since_best = torch.where(active, torch.where(improved, 0, since_best + 1), since_best)
-                    stopped |= active & (since_best >= cfg.plateau_patience)
+                    improved = scores["success_rate"] > st.best + 1e-9
+                    st.best = torch.where(active & improved, scores["success_rate"], st.best)
+                    st.since_best = torch.where(active, torch.where(improved, 0, st.since_best + 1), st.since_best)
+                    st.stopped |= active & (st.since_best >= cfg.plateau_patience)
+            st.round = r
+            checkpoint()
             if self.callback:
                 self.callback(RoundInfo(r, active, self.dataset.length.clone(), added[:, r].sum(-1), mse,
                                         evaluated, None if scores is None else scores["success_rate"],
                                         time.perf_counter() - t_round))
 
         # rounds not run (every experiment had stopped): the sizes stay where they were
+        last_round = st.round
         sizes[:, last_round + 1 :] = sizes[:, last_round : last_round + 1]
 
         # final policies (Table 2, Fig. 4): every experiment's policy is frozen after its last round, so
@@ -499,9 +543,9 @@ class Trainer:
                                         time.perf_counter() - t_final, phase="final"))
 
         keys = ("success_rate", "pos_error_m", "heading_error_rad", "dataset_size")
-        curve = {k: torch.stack([c[k] for c in curve_vals], dim=1) for k in keys}
-        curve_mask = torch.stack(curve_who, dim=1)
-        runs_at = torch.stack(curve_run, dim=1)
+        curve = {k: torch.stack([c[k] for c in st.curve], dim=1) for k in keys}
+        curve_mask = torch.stack(st.curve_mask, dim=1)
+        runs_at = torch.stack(st.curve_run, dim=1)
         final = {k: v[:, -1].clone() for k, v in curve.items()}
 
         self.logger.hparams(
@@ -513,7 +557,7 @@ class Trainer:
             config=cfg, experiments=list(self.experiments), curve_run=runs_at, curve=curve,
             curve_mask=curve_mask, final=final, practice_runs=done_runs, sizes=sizes, added=added,
             operator_counts=op_counts, dataset=self.dataset, regressor=self.regressor,
-            seconds=time.perf_counter() - t_start,
+            seconds=st.seconds + time.perf_counter() - t_start,
         )
 
     def _hparams(self, e: int, runs_done: int) -> dict[str, Any]:
