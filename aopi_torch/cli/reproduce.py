@@ -11,6 +11,7 @@ from typing import Any
 __all__ = [
     "add_experiment_args",
     "add_parser",
+    "checkpoint_kwargs",
     "config_from_args",
     "parse_goal_bounds",
     "parse_practice_runs",
@@ -140,6 +141,33 @@ def add_experiment_args(p: argparse.ArgumentParser, *, default_seeds: str) -> No
     p.add_argument("--no-path-figures", action="store_true",
                    help="skip the ground-path figures at each evaluation (faster)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--checkpoint", default=None, metavar="DIR",
+                   help="write a checkpoint to DIR after the demonstrations and every --checkpoint-every practice "
+                   "runs (atomically: a kill never leaves a broken one); without --resume an old one is replaced")
+    p.add_argument("--checkpoint-every", type=_positive, default=1, metavar="K",
+                   help="practice runs between checkpoints (default 1)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue from the checkpoint in --checkpoint DIR (start fresh if there is none); the "
+                   "result is bit-identical to an uninterrupted run's. Pass the same options as the first run: "
+                   "a checkpoint of another config is refused")
+
+
+def checkpoint_kwargs(args: argparse.Namespace, command: str) -> dict[str, Any]:
+    """``Trainer.run`` keyword arguments of ``--checkpoint / --checkpoint-every / --resume``; says on stderr
+    whether a run resumes or replaces a checkpoint. Raises ``ValueError`` for ``--resume`` alone."""
+    if args.checkpoint is None:
+        if args.resume:
+            raise ValueError("--resume needs --checkpoint DIR")
+        return {}
+    from ..checkpoint import latest_round
+
+    done = latest_round(args.checkpoint)
+    if done is not None and args.resume:
+        print(f"aopi {command}: resuming from {args.checkpoint} after practice run {done}", file=sys.stderr)
+    elif done is not None:
+        print(f"aopi {command}: starting fresh; the checkpoint in {args.checkpoint} will be replaced "
+              "(pass --resume to continue it)", file=sys.stderr)
+    return {"checkpoint_dir": args.checkpoint, "checkpoint_every": args.checkpoint_every, "resume": args.resume}
 
 
 def config_from_args(args: argparse.Namespace, *, variants: list[str], practice_runs: dict[str, int],
@@ -168,6 +196,10 @@ def progress_callback(config: Any, *, quiet: bool) -> tuple[Callable[[Any], None
     seen: dict[str, float] = {}
 
     def callback(info: Any) -> None:
+        if info.phase == "resume":  # demonstrations and info.run practice runs were done before the kill
+            bar.set_description(f"resumed after practice run {info.run}/{config.max_runs}")
+            bar.update(info.run + 1)
+            return
         phase = "final evaluation" if info.phase == "final" else f"practice run {info.run}/{config.max_runs}"
         bar.set_description(phase)
         if info.success_rate is not None:
@@ -211,6 +243,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     try:
         config = config_from_args(args, variants=variants, practice_runs=args.practice_runs)
+        ckpt = checkpoint_kwargs(args, "reproduce")
     except ValueError as err:
         print(f"aopi reproduce: error: {err}", file=sys.stderr)
         return 2
@@ -219,8 +252,11 @@ def run(args: argparse.Namespace) -> int:
     try:
         summary, result = reproduce(
             config, out_dir=args.out, logdir=None if args.no_tensorboard else args.logdir,
-            callback=callback, path_figures=not args.no_path_figures,
+            callback=callback, path_figures=not args.no_path_figures, **ckpt,
         )
+    except ValueError as err:  # e.g. a checkpoint of another config
+        print(f"aopi reproduce: error: {err}", file=sys.stderr)
+        return 2
     finally:
         close()
     seconds = time.perf_counter() - t0

@@ -8,7 +8,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from .reproduce import add_experiment_args, config_from_args, progress_callback
+from .reproduce import add_experiment_args, checkpoint_kwargs, config_from_args, progress_callback
 
 __all__ = ["add_parser"]
 
@@ -63,6 +63,7 @@ def run(args: argparse.Namespace) -> int:
         config = config_from_args(args, variants=[args.variant], practice_runs=runs, teacher=args.teacher)
         teacher = make_teacher(args.teacher, seed=mix_seeds(config.seeds, salt=2), advice_log=args.advice_log,
                                record_advice=args.record_advice)
+        ckpt = checkpoint_kwargs(args, "train")
     except ValueError as err:
         return fail(str(err))
     callback, close = progress_callback(config, quiet=args.quiet)
@@ -71,8 +72,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         with TensorBoardLogger(None if args.no_tensorboard else args.logdir, names) as logger:
             result = Trainer(config, teacher=teacher, logger=logger, callback=callback,
-                             path_figures=not args.no_path_figures).run()
-    except ValueError as err:  # e.g. a recorded log that does not match these executions
+                             path_figures=not args.no_path_figures).run(**ckpt)
+    except ValueError as err:  # e.g. a recorded log that does not match these executions, another config
         return fail(str(err))
     finally:
         close()
