@@ -113,6 +113,9 @@ def _setup(trainer: Trainer) -> dict[str, Any]:
         "operators": [getattr(op, "name", str(i)) for i, op in enumerate(trainer.operators)],
         "goal_sets": _goal_digest(trainer),
         "env_params": repr(trainer.env_params),
+        # the scripted advisor's scoring knobs: a resume under other defaults would advise differently
+        "teacher_settings": json.loads(json.dumps(trainer.teacher.state(), default=str))
+        if callable(getattr(trainer.teacher, "state", None)) else None,
     }
 
 
