@@ -32,7 +32,8 @@ M-Demo (after 23 practice runs)".
 
 Random streams: goal sets are drawn per seed (independent of what else is in the batch); the simulator's and
 the teacher's noise come from generators seeded from the whole seed list, so one seed's numbers depend on
-which other seeds share its batch (a batch is reproducible as a whole).
+which other seeds share its batch (a batch is reproducible as a whole — and, with ``checkpoint_dir``,
+resumable bit for bit after a kill: every generator's state is checkpointed, see :mod:`aopi_torch.checkpoint`).
 """
 
 from __future__ import annotations
