@@ -72,6 +72,8 @@ __all__ = [
 ]
 
 _SOURCE_NAMES = {int(s): s.name.lower() for s in Source}
+# counter-noise streams (envs.noise): key = mix_key(seed, stream, count)
+_STREAM_DEMO, _STREAM_PRACTICE, _STREAM_EVAL = 1, 2, 3
 
 
 # ---------------------------------------------------------------------------------------------- result
@@ -163,8 +165,10 @@ class CombinedTeacher:
             self.log.write(rollout, advice, run=run)
         return advice
 
-    def demonstrate(self, goals: torch.Tensor) -> TensorDict:
-        return self.demonstrator.demonstrate(goals)
+    def demonstrate(self, goals: torch.Tensor, *, noise_keys: torch.Tensor | None = None) -> TensorDict:
+        from .teachers.base import demonstrate_with_keys
+
+        return demonstrate_with_keys(self.demonstrator, goals, noise_keys)
 
     def rng_state(self) -> dict[str, Any]:
         """Both parts' ``rng_state()`` (a part without one is refused: it could not be resumed)."""
@@ -310,9 +314,27 @@ class Trainer:
             kw["max_steps"] = self.config.max_steps
         return SegwayEnv(batch_size=batch_size, **kw)
 
-    def _rollout(self, env: Any, goals: torch.Tensor, experiments: torch.Tensor | None = None) -> TensorDict:
+    def _keys(self, stream: int, counts: torch.Tensor | int, rows: str = "experiments") -> torch.Tensor:
+        """Counter-noise keys, one per experiment (``rows="experiments"``, ``counts [E]`` or an int) or per
+        seed (``rows="seeds"``): ``mix_key(seed, stream, count)`` — a pure function of the seed, so an
+        experiment's noise does not depend on the rest of the batch."""
+        from .envs.noise import mix_key
+
+        seeds = self.config.seeds if rows == "seeds" else [s for _, s in self.experiments]
+        c = [int(counts)] * len(seeds) if isinstance(counts, int) else [int(x) for x in counts.tolist()]
+        return torch.tensor([mix_key(s, stream, n) for s, n in zip(seeds, c)], dtype=torch.int64)
+
+    def _demonstrate(self, goals: torch.Tensor, run: int) -> TensorDict:
+        """The teacher's demonstrations of per-seed ``goals [S, B, 3]`` at ``run`` (per-seed noise streams)."""
+        from .teachers.base import demonstrate_with_keys
+
+        return demonstrate_with_keys(self.teacher, goals, self._keys(_STREAM_DEMO, run, rows="seeds"))
+
+    def _rollout(self, env: Any, goals: torch.Tensor, experiments: torch.Tensor | None = None,
+                 noise_keys: torch.Tensor | None = None) -> TensorDict:
         """Execute the current policies on ``goals [E, B, 3]``, or only experiments ``experiments [E']``
-        on ``goals [E', B, 3]`` (then the rollout is ``[E', B, T]`` and ends when *those* are done)."""
+        on ``goals [E', B, 3]`` (then the rollout is ``[E', B, T]`` and ends when *those* are done).
+        ``noise_keys [E']``: per-experiment counter-noise streams (else the env's generator)."""
         from .envs import rollout
 
         reg = self.regressor
@@ -326,7 +348,10 @@ class Trainer:
                 full[experiments] = obs
                 return reg.predict(full)[experiments]
 
-        return rollout(env, policy, goals, max_steps=self.config.max_steps)
+        from .envs.noise import CounterNoise
+
+        noise = None if noise_keys is None else CounterNoise(noise_keys)
+        return rollout(env, policy, goals, max_steps=self.config.max_steps, noise=noise)
 
     def _fit(self) -> torch.Tensor:
         report = self.regressor.fit(self.dataset)
@@ -365,10 +390,12 @@ class Trainer:
             obs[si], act[si], mask=valid[si] & who[:, None], source=int(source), run=run, step=step[si]
         )
 
-    def _evaluate(self, env: Any, goals: torch.Tensor) -> tuple[FinalErrors, TensorDict]:
+    def _evaluate(self, env: Any, goals: torch.Tensor, runs_done: torch.Tensor) -> tuple[FinalErrors, TensorDict]:
+        """Roll every policy out on the test goals ``[E, N, 3]``; an experiment's noise is keyed by its seed
+        and its runs done, so a policy scored twice (a finished experiment) gets the same score."""
         from .envs import final_pose
 
-        ro = self._rollout(env, goals)
+        ro = self._rollout(env, goals, noise_keys=self._keys(_STREAM_EVAL, runs_done))
         return final_errors(final_pose(ro), goals), ro
 
     def _log_eval(self, run: torch.Tensor, scores: dict[str, torch.Tensor], who: torch.Tensor, ro: TensorDict,
@@ -422,7 +449,7 @@ class Trainer:
             self.regressor = self._make_regressor()
             st = RunState.start(E, R + 1, len(Source), n_ops)
             # demonstration phase (Algorithm 1, lines 1-2): each seed's demonstrations, shared by its variants
-            demo = self.teacher.demonstrate(self.goal_sets.demo)
+            demo = self._demonstrate(self.goal_sets.demo, 0)
             self._append_demos(demo, torch.ones(E, dtype=torch.bool), source=Source.DEMO, run=0)
             mse = self._fit()
             st.sizes[:, 0] = self.dataset.length
@@ -437,7 +464,7 @@ class Trainer:
         sizes, added, op_counts, done_runs = st.sizes, st.added, st.operator_counts, st.done_runs
 
         def evaluate(who: torch.Tensor) -> dict[str, torch.Tensor]:
-            errs, ro = self._evaluate(envs["eval"], test_goals)
+            errs, ro = self._evaluate(envs["eval"], test_goals, done_runs)
             scores = errs.mean(-1)
             scores["dataset_size"] = self.dataset.length.to(torch.float32)
             st.curve.append({k: v.clone() for k, v in scores.items()})
@@ -480,7 +507,8 @@ class Trainer:
             if bool(fb_mode.any()):
                 # execute (lines 4-9) the experiments that get feedback, then advise (line 10)
                 sub = fb_mode.nonzero().flatten()
-                ro = self._rollout(envs["practice"], goals_s[self.seed_index[sub]], experiments=sub)
+                ro = self._rollout(envs["practice"], goals_s[self.seed_index[sub]], experiments=sub,
+                                   noise_keys=self._keys(_STREAM_PRACTICE, r)[sub])
                 advice = self.teacher.advise(ro, run=r)  # exp indexes into sub
                 if advice.batch_size[0] > 0:
                     from .f3mrp import corrections
@@ -502,7 +530,7 @@ class Trainer:
                     ).reshape(E, n_ops)
             if bool(demo_mode.any()):
                 # M-Demo: the teacher demonstrates the practice goal; the whole demonstration joins D
-                demo = self.teacher.demonstrate(goals_s)
+                demo = self._demonstrate(goals_s, r)
                 self._append_demos(demo, demo_mode, source=Source.MORE_DEMO, run=r)
 
             done_runs += active.to(torch.int64)

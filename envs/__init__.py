@@ -12,6 +12,7 @@ from .goals import (
     practice_and_test_sets,
     sample_goals,
 )
+from .noise import CounterNoise, mix_key
 from .rollout import final_pose, rollout, rollout_from_state
 from .segway import SegwayEnv, SegwayParams, SegwayState, segway_step
 
@@ -20,6 +21,7 @@ __all__ = [
     "COMPACT_GOAL_BOUNDS",
     "DEFAULT_GOAL_BOUNDS",
     "OBS_DIM",
+    "CounterNoise",
     "GoalSet",
     "GoalSetExhausted",
     "SegwayEnv",
@@ -27,6 +29,7 @@ __all__ = [
     "SegwayState",
     "bounds_from_rollout",
     "final_pose",
+    "mix_key",
     "positioning_features",
     "practice_and_test_sets",
     "rollout",

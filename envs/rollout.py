@@ -31,6 +31,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from .features import positioning_features, wrap_angle
+from .noise import CounterNoise
 from .segway import (
     DEFAULT_PARAMS,
     INIT_NOISE_DIM,
@@ -83,6 +84,7 @@ def rollout_from_state(
     max_steps: int = 450,
     generator: torch.Generator | None = None,
     policy_inference_mode: bool = False,
+    noise: CounterNoise | None = None,
 ) -> TensorDict:
     """Roll out a state-feedback controller for goals ``[*batch, 3]``; returns ``[*batch, T]``.
 
@@ -93,6 +95,9 @@ def rollout_from_state(
     caching state in ``predict`` would keep inference tensors, which autograd later refuses).
     ``act_fn`` must not modify ``observation`` or ``state.poses`` in place: each step writes its results
     straight into the rollout's buffers (no per-step copies), so those are views of the record.
+    ``noise``: per-row counter-based streams (:class:`~aopi_torch.envs.noise.CounterNoise` whose keys are
+    the leading batch dims, e.g. one per experiment) used instead of ``generator``: each row's noise then
+    depends on its key and the step only, not on the other rows or on how long they run.
 
     >>> goals = torch.tensor([[2.0, 0.5, 0.0], [1.5, -0.5, 0.3]])
     >>> td = rollout_from_state(lambda obs, s, t: torch.tensor([0.5, 0.0]).expand(2, 2), goals,
@@ -101,7 +106,7 @@ def rollout_from_state(
     (torch.Size([2, 30]), True)
     """
     c = params if isinstance(params, SegwayConstants) else SegwayConstants.from_params(params)
-    if generator is None:
+    if generator is None and noise is None:
         generator = torch.Generator()
         generator.seed()
     goals = torch.as_tensor(goals, dtype=torch.float32)
@@ -118,13 +123,17 @@ def rollout_from_state(
         act_buf = torch.empty((t_max, *batch, 2))  # the executed (clipped) command
         vel_buf = torch.empty((t_max, *batch, 2))
         term_buf = torch.empty((t_max, *batch), dtype=torch.bool)
-        noise = torch.empty((*batch, NOISE_DIM))
+        step_noise = torch.empty((*batch, NOISE_DIM))
         ended = torch.zeros(batch, dtype=torch.bool)
         act_shape = act_buf.shape[1:]
         # per-step views, made once
         rows = tuple(zip(act_buf, zip(poses_buf[1:], vel_buf, obs_buf[1:], term_buf)))
         with inference:
-            state = initial_state(goals, torch.randn((*batch, INIT_NOISE_DIM), generator=generator), c)
+            if noise is None:
+                init_noise = torch.randn((*batch, INIT_NOISE_DIM), generator=generator)
+            else:
+                init_noise = noise.normal(-1, (*batch, INIT_NOISE_DIM))
+            state = initial_state(goals, init_noise, c)
             poses_buf[0] = state.poses
             state = state._replace(poses=poses_buf[0])
             obs = positioning_features(state.odom, goals, out=obs_buf[0])
@@ -140,8 +149,11 @@ def rollout_from_state(
                 if action.shape != act_shape:
                     action = action.expand(act_shape)
                 torch.clamp(action, c.act_low, c.act_high, out=act_t)  # the executed command
-                noise.normal_(generator=generator)
-                state, obs, _ = segway_step(state, act_t, noise, c, clip=False, out=out_t)
+                if noise is None:
+                    step_noise.normal_(generator=generator)
+                else:
+                    noise.normal(t, step_noise.shape, out=step_noise)
+                state, obs, _ = segway_step(state, act_t, step_noise, c, clip=False, out=out_t)
                 n = t + 1
                 if t % 4 == 3:
                     ended |= term_buf[t - 3 : n].any(0)
@@ -240,13 +252,15 @@ def rollout(
     generator: torch.Generator | None = None,
     seed: int | None = None,
     policy_inference_mode: bool = False,
+    noise: CounterNoise | None = None,
 ) -> TensorDict:
     """Fast rollout of ``policy`` toward goals ``[*batch, 3]`` until all episodes are done.
 
     ``policy``: callable ``observation [*batch, 3] -> action [*batch, 2]`` or a TensorDictModule reading
     ``"observation"`` and writing ``"action"``. ``env`` supplies the model (its params and
     ``max_steps``); its own state is not touched and its batch size need not match ``goals``.
-    Randomness: ``seed`` (a fresh generator), else ``generator``, else the env's generator.
+    Randomness: ``noise`` (per-row counter-based streams, see :func:`rollout_from_state`), else ``seed`` (a
+    fresh generator), else ``generator``, else the env's generator.
     ``policy_inference_mode``: see :func:`rollout_from_state` (off by default: safe for any policy). Returns a
     TensorDict ``[*batch, T]`` with the keys listed in the module docstring; ``T`` ≤ ``max_steps``.
 
@@ -273,6 +287,7 @@ def rollout(
         max_steps=default_steps if max_steps is None else max_steps,
         generator=generator,
         policy_inference_mode=policy_inference_mode,
+        noise=noise,
     )
 
 

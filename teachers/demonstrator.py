@@ -24,6 +24,7 @@ from typing import Any
 
 import torch
 from aopi_torch.envs.features import wrap_angle
+from aopi_torch.envs.noise import CounterNoise
 from aopi_torch.envs.rollout import rollout_from_state
 from aopi_torch.envs.segway import DEFAULT_PARAMS, SegwayConstants, SegwayParams, SegwayState
 from tensordict import TensorDict
@@ -166,26 +167,45 @@ class Demonstrator:
         )
         return torch.where(self._stopped(pose, goal).unsqueeze(-1), 0.0, act)
 
-    def demonstrate(self, goals: torch.Tensor) -> TensorDict:
+    def demonstrate(self, goals: torch.Tensor, *, noise_keys: torch.Tensor | None = None) -> TensorDict:
         """Teleoperate the robot to each goal ``[*batch, 3]``; returns the recording ``[*batch, T]`` with
-        the keys of :func:`aopi_torch.envs.rollout` (observation from the robot's odometry)."""
+        the keys of :func:`aopi_torch.envs.rollout` (observation from the robot's odometry).
+
+        noise_keys: int64 ``[*lead]`` (a prefix of ``batch``, e.g. one key per seed): every random choice —
+        gains, speed, delay, tremor and the robot's own noise — then comes from per-row counter-based
+        streams (:class:`~aopi_torch.envs.noise.CounterNoise`), so a row's demonstration depends on its key
+        only; without keys they come from this demonstrator's generator.
+        """
         p = self.params
         goals = torch.as_tensor(goals, dtype=torch.float32)
         batch = goals.shape[:-1]
         g = self.rng
+        streams = None if noise_keys is None else CounterNoise(noise_keys)
+
+        def normal(tag: int, shape: tuple[int, ...], t: int = 0) -> torch.Tensor:
+            if streams is None:
+                return torch.randn(shape, generator=g)
+            return streams.derive(tag).normal(t, shape)
+
         v_max, v_min, w_max = self._limits()
-        factors = torch.exp(p.gain_spread * torch.randn((*batch, 3), generator=g))
+        factors = torch.exp(p.gain_spread * normal(1, (*batch, 3)))
         k_rho, k_alpha, h = (p.k_rho * factors[..., 0], p.k_alpha * factors[..., 1], p.h * factors[..., 2])
         # preferred top speed: up to `speed_spread` slower than the joystick limit
-        speed = v_max * (1.0 - p.speed_spread * torch.rand(batch, generator=g))
-        delay = torch.randint(p.delay_steps_min, p.delay_steps_max + 1, batch, generator=g)
+        n_delays = p.delay_steps_max - p.delay_steps_min + 1
+        if streams is None:
+            speed = v_max * (1.0 - p.speed_spread * torch.rand(batch, generator=g))
+            delay = torch.randint(p.delay_steps_min, p.delay_steps_max + 1, batch, generator=g)
+        else:
+            u = streams.derive(2).uniform(0, (*batch, 2))
+            speed = v_max * (1.0 - p.speed_spread * u[..., 0].to(torch.float32))
+            delay = p.delay_steps_min + torch.floor(u[..., 1] * n_delays).to(torch.int64).clamp_max(n_delays - 1)
         tremor_std = torch.tensor([p.tremor_v_mps, p.tremor_w_radps])
         quantum = torch.tensor([p.quantum_v_mps, p.quantum_w_radps])
         innov = (1.0 - p.tremor_corr**2) ** 0.5
         history = torch.empty((self.max_steps + 1, *batch, 5))  # true (x, y, θ, v, ω) per step
         lead_s = delay.to(torch.float32) * self.robot.dt_s
         mem = {
-            "tremor": tremor_std * torch.randn((*batch, 2), generator=g),
+            "tremor": tremor_std * normal(3, (*batch, 2)),
             "released": torch.zeros(batch, dtype=torch.bool),
         }
 
@@ -218,9 +238,11 @@ class Demonstrator:
                 near_radius_m=p.near_radius_m,
                 k_heading=p.k_heading * factors[..., 1],
             )
-            shake = innov * tremor_std * torch.randn((*batch, 2), generator=g)
+            shake = innov * tremor_std * normal(4, (*batch, 2), t)
             mem["tremor"] = p.tremor_corr * mem["tremor"] + shake
             cmd = torch.round((cmd + mem["tremor"]) / quantum) * quantum
             return torch.where(mem["released"].unsqueeze(-1), 0.0, cmd)
 
-        return rollout_from_state(act, goals, params=self.consts, max_steps=self.max_steps, generator=g)
+        robot_noise = None if streams is None else streams.derive(5)
+        return rollout_from_state(act, goals, params=self.consts, max_steps=self.max_steps, generator=g,
+                                  noise=robot_noise)

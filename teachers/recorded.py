@@ -102,8 +102,9 @@ class RecordedTeacher:
             start=[r["start"] for r in recs], stop=[r["stop"] for r in recs],
         )
 
-    def demonstrate(self, goals: torch.Tensor) -> TensorDict:
-        """The next recorded demonstration(s); their goals must equal ``goals [E, B, 3]``."""
+    def demonstrate(self, goals: torch.Tensor, *, noise_keys: torch.Tensor | None = None) -> TensorDict:
+        """The next recorded demonstration(s); their goals must equal ``goals [E, B, 3]`` (``noise_keys`` is
+        accepted and ignored: a recording has no randomness left)."""
         if self._pool is not None:
             return self._from_pool(torch.as_tensor(goals, dtype=torch.float32))
         if self._next_demo >= len(self._demos):

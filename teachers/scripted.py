@@ -56,6 +56,7 @@ from tensordict import TensorDict
 from aopi_torch.f3mrp import empty_advice, final_pose_of, make_advice
 from aopi_torch.operators import POSITIONING, Operator, OperatorContext, as_bounds
 
+from .base import demonstrate_with_keys
 from .log import AdviceLog
 
 __all__ = ["ScriptedTeacher", "candidate_segments"]
@@ -161,9 +162,10 @@ class ScriptedTeacher:
 
     # ---- Teacher protocol ----------------------------------------------------------------------
 
-    def demonstrate(self, goals: torch.Tensor) -> TensorDict:
-        """Demonstrations to ``goals [E, B, 3]``, delegated to the demonstrator."""
-        return self.demonstrator.demonstrate(goals)
+    def demonstrate(self, goals: torch.Tensor, *, noise_keys: torch.Tensor | None = None) -> TensorDict:
+        """Demonstrations to ``goals [E, B, 3]``, delegated to the demonstrator (``noise_keys``: see
+        :func:`~aopi_torch.teachers.base.demonstrate_with_keys`)."""
+        return demonstrate_with_keys(self.demonstrator, goals, noise_keys)
 
     def advise(self, rollout: TensorDict, *, run: int) -> TensorDict:
         """Up to ``max_advice`` non-overlapping advice per execution of ``rollout [E, B, T]``

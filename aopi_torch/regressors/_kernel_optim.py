@@ -26,7 +26,8 @@ class MinimizeResult(NamedTuple):
 
 
 def _projected_gradient(
-    x: torch.Tensor, f: torch.Tensor, g: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor, tol: float
+    x: torch.Tensor, f: torch.Tensor, g: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor,
+    tol: float | torch.Tensor,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Box-constrained stationarity of every problem: ``free [Q, d]`` (coordinates not pinned at a bound by
     their gradient), the projected gradient ``pg [Q, d]`` and ``small [Q]`` (its largest entry is at most
@@ -42,7 +43,7 @@ def minimize_bfgs(
     upper: torch.Tensor,
     *,
     max_iter: int = 100,
-    tol: float = 1e-4,
+    tol: float | torch.Tensor = 1e-4,
     max_step: float = 2.0,
     max_backtracks: int = 6,
 ) -> MinimizeResult:
@@ -150,11 +151,12 @@ def minimize_newton(
     upper: torch.Tensor,
     *,
     max_iter: int = 100,
-    tol: float = 1e-4,
+    tol: float | torch.Tensor = 1e-4,
     max_step: float = 2.0,
     max_backtracks: int = 6,
     stall: float = 1e-10,
     decrement: float = 0.0,
+    active: torch.Tensor | None = None,
 ) -> MinimizeResult:
     """Minimise ``Q`` independent smooth objectives over boxes with a batched, box-projected Newton method.
 
@@ -165,7 +167,9 @@ def minimize_newton(
     :func:`minimize_bfgs` does, with ``stall`` the relative decrease below which an iteration counts as
     no progress, or where ``H`` is positive definite and the Newton decrement ``½ gᵀH⁻¹g`` (the
     predicted excess of ``f`` over its minimum) is at most ``decrement · |f|``. Each problem's trajectory
-    depends only on its own objective.
+    depends only on its own objective (and on its entry of ``tol``, a float or ``[Q]``). ``active [Q]``: the
+    problems to minimise (the objective is only asked about them); the others come back at ``x0`` (clamped),
+    their ``f`` whatever the objective returned for an inactive problem, ``converged`` False.
 
     >>> lo, hi = torch.full((2, 2), -5.0), torch.full((2, 2), 5.0)
     >>> c = torch.tensor([[1.0, -1.0], [2.0, 0.5]])
@@ -177,11 +181,11 @@ def minimize_newton(
     q, d = x0.shape
     dt = x0.dtype
     x = torch.minimum(torch.maximum(x0, lower), upper)
-    every = torch.ones(q, dtype=torch.bool)
-    f, g, h = fun(x, every)
+    todo = torch.ones(q, dtype=torch.bool) if active is None else active.to(torch.bool)
+    f, g, h = fun(x, todo)
     evaluations = 1
     eye = torch.eye(d, dtype=dt).expand(q, d, d)
-    done = torch.zeros(q, dtype=torch.bool)
+    done = ~todo
     converged = torch.zeros(q, dtype=torch.bool)
     tiny = torch.finfo(dt).tiny
     iterations = 0
@@ -224,7 +228,15 @@ def minimize_newton(
         alpha = torch.ones(q, dtype=dt)
         searching = ~done
         x_new, f_new, g_new, h_new = x.clone(), f.clone(), g.clone(), h.clone()
+        # each problem gets max_backtracks tries (+1 where it tries the jump first), whatever the others do
+        budget = max_backtracks + jumping.to(torch.int64)
+        exhausted = torch.zeros(q, dtype=torch.bool)
         for attempt in range(max_backtracks + int(bool(jumping.any()))):
+            out_of_tries = searching & (attempt >= budget)
+            exhausted |= out_of_tries
+            searching = searching & ~out_of_tries
+            if not bool(searching.any()):
+                break
             jump_try = attempt == 0 and bool(jumping.any())
             direction = first if jump_try else step
             trial = torch.minimum(torch.maximum(x + alpha[:, None] * direction, lower), upper)
@@ -245,7 +257,7 @@ def minimize_newton(
             searching &= ~hopeless
             if not bool(searching.any()):
                 break
-        done |= searching
+        done |= searching | exhausted
         stalled = ~done & (f - f_new <= stall * f.abs())
         converged |= stalled
         done |= stalled

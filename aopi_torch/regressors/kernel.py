@@ -36,7 +36,7 @@ __all__ = ["KernelRegressor", "kernel_weights", "loo_terms"]
 
 _CUT = -80.0  # weights below exp(-80) of the largest are exactly 0 (no subnormals; same in C++)
 _PAIRS_PER_CHUNK = 1 << 20  # torch path: query rows per chunk so that E·rows·N stays near this
-_POLISH_PAIRS = 1 << 23  # full-LOO fits with at most this many kernel pairs end with a float64 polish
+_POLISH_PAIRS = 1 << 21  # experiments whose full LOO has at most this many kernel pairs end with a float64 polish
 _MAX_STEP = 2.0  # the largest change of any log s in one Newton iteration
 _PREFIT_ROWS = 256  # polished cold fits of more than twice this many rows start from a subsample's fit
 
@@ -228,7 +228,7 @@ class KernelRegressor:
             irrelevant input's s from collapsing to 0 and a repeated point's from exploding.
         backend: ``"auto"`` (C++ kernel for float32 when it builds, else torch), ``"native"``, ``"torch"``.
         num_threads: threads of the C++ kernel (default ``torch.get_num_threads()``).
-        seed: seeds the generator that draws the sampled LOO query rows.
+        seed: keys the counter-based hash that samples the LOO query rows (with the experiment's row count).
 
     Shapes: ``fit(obs [N, 3], act [N, 2])`` then ``predict([B, 3]) -> [B, 2]``; or batched
     ``fit(obs [E, N, 3], act [E, N, 2], lengths=[E])`` (or ``mask=[E, N]``, or a Dataset) then
@@ -272,6 +272,7 @@ class KernelRegressor:
         self.num_threads = num_threads
         self.seed = int(seed)
         self._generator = torch.Generator().manual_seed(self.seed)
+        self._loo_draws = 0
         self._log_s: torch.Tensor | None = None  # [E, P, 3]
         self._x: torch.Tensor | None = None  # [E, N, 3], valid rows first
         self._y: torch.Tensor | None = None  # [E, N, 2]
@@ -331,14 +332,23 @@ class KernelRegressor:
         row_ok = (qidx >= 0) & (n[:, None] >= 2)
         return _loss_and_grad(yhat.double(), jac.double(), target, row_ok, log_s.shape[1])
 
-    def _query_rows(self, n: torch.Tensor, max_rows: int, limit: int | None) -> torch.Tensor:
-        """``qidx [E, M]``: all valid rows, or a uniform sample of ``limit`` of them where there are more."""
+    def _query_rows(self, n: torch.Tensor, max_rows: int, limit: int | None, draw: int = 0) -> torch.Tensor:
+        """``qidx [E, M]``: each experiment's valid rows in order, or — where it has more than ``limit`` — a
+        uniform sample of ``limit`` of them. The sample is a pure function of the regressor's seed, the
+        experiment's row count and ``draw`` (counter-based hashing, no shared generator): an experiment's
+        fit does not depend on the other experiments in the batch, and a re-fit on unchanged data sees
+        the same objective."""
+        idx = torch.arange(max_rows).expand(n.shape[0], max_rows)
         if limit is None or max_rows <= limit:
-            idx = torch.arange(max_rows).expand(n.shape[0], max_rows)
             return torch.where(idx < n[:, None], idx, -1)
-        keys = torch.rand(n.shape[0], max_rows, generator=self._generator)
-        keys = keys.masked_fill(torch.arange(max_rows)[None, :] >= n[:, None], 2.0)
-        order = torch.argsort(keys, dim=1)[:, :limit]
+        from ..envs.noise import CounterNoise, mix_key
+
+        sampled = n > limit
+        streams = CounterNoise(torch.tensor([mix_key(self.seed, int(k), draw) for k in n.tolist()], dtype=torch.int64))
+        keys = torch.where(sampled[:, None], streams.uniform(0, (n.shape[0], max_rows)),
+                           idx.to(torch.float64) / (max_rows + 1))  # unsampled: rows in order
+        keys = keys.masked_fill(idx >= n[:, None], 2.0)
+        order = torch.argsort(keys, dim=1, stable=True)[:, :limit]
         return torch.where(keys.gather(1, order) < 2.0, order, -1)
 
     def _minimise(
@@ -353,16 +363,19 @@ class KernelRegressor:
         hi: torch.Tensor,
         *,
         native: bool,
-        sampled: bool,
+        sampled: torch.Tensor,
         prefit: bool = False,
         y_exact: torch.Tensor | None = None,
-    ) -> tuple[MinimizeResult, MinimizeResult | None, int]:
+    ) -> tuple[MinimizeResult, MinimizeResult | None, int, torch.Tensor]:
         """Minimise the LOO error over ``log s`` from ``theta0 [E, P, 3]`` within ``[lo, hi]``.
 
         Native: Newton with the exact Hessian on the float32 kernel, then (full LOO with at most
         ``_POLISH_PAIRS`` kernel pairs) a float64 Newton polish to the float64 optimum; ``prefit``:
         start from a fit on a subsample (:meth:`_prefit`) where that has fewer rows. Torch: BFGS.
-        Returns the float32 (or BFGS) result, the polish's (or None) and the subsample fit's evaluations.
+        ``sampled [E]``: experiments whose LOO is estimated on a sample of query rows (never polished).
+        Every choice is made per experiment (whether to polish, to prefit, the tolerance), so an
+        experiment's fit depends on its own data only. Returns the float32 (or BFGS) result, the polish's
+        (or None), the subsample fit's evaluations and ``polished [E·P]``.
         """
         e, nmax, _ = x.shape
         p = self._groups
@@ -375,7 +388,8 @@ class KernelRegressor:
                 f, g = self._loo(x, yc, n, theta.view(e, p, 3).to(dt), qidx, False)
                 return f.reshape(e * p), g.reshape(e * p, 3)
 
-            return minimize_bfgs(objective, q0, lo2, hi2, max_iter=self.max_iter, tol=self.tol), None, 0
+            none = torch.zeros(e * p, dtype=torch.bool)
+            return minimize_bfgs(objective, q0, lo2, hi2, max_iter=self.max_iter, tol=self.tol), None, 0, none
 
         # the float64 polish sees the data exactly (y centred in float64, not float32-rounded)
         valid = torch.arange(nmax)[None, :] < n[:, None]
@@ -410,24 +424,27 @@ class KernelRegressor:
 
             return objective
 
-        polish = not sampled and qidx.shape[1] * nmax * p * e <= _POLISH_PAIRS and self.max_iter > 0
+        queries = row_ok.sum(1)  # [E]
+        polish_e = ~sampled & (queries * n * p <= _POLISH_PAIRS) & (self.max_iter > 0)
+        polish = polish_e.repeat_interleave(p)  # [E·P]
         prefit_evals = 0
-        if prefit and polish and nmax > 2 * _PREFIT_ROWS:
+        do_prefit = polish_e & (n > 2 * _PREFIT_ROWS) if prefit else torch.zeros(e, dtype=torch.bool)
+        if bool(do_prefit.any()):
             start, prefit_evals = self._prefit(x, yc, n, var, theta0, lo, hi)
-            q0 = start.reshape(e * p, 3).double()
-            q0 = torch.minimum(torch.maximum(q0, lo2), hi2)
+            start = torch.minimum(torch.maximum(start.reshape(e * p, 3).double(), lo2), hi2)
+            q0 = torch.where(do_prefit.repeat_interleave(p)[:, None], start, q0)
         # with a polish to follow, the float32 phase only has to land in the optimum's quadratic basin
-        tol32 = max(self.tol, 1e-3) if polish else self.tol
+        tol32 = torch.where(polish, max(self.tol, 1e-3), self.tol).double()
         res = minimize_newton(
             make_objective(torch.float32), q0, lo2, hi2, max_iter=self.max_iter, tol=tol32, max_step=_MAX_STEP
         )
-        if not polish:
-            return res, None, prefit_evals
+        if not bool(polish.any()):
+            return res, None, prefit_evals, polish
         fine = minimize_newton(
             make_objective(torch.float64), res.x, lo2, hi2, max_iter=min(self.max_iter, 5),
-            tol=min(self.tol, 1e-10), stall=1e-15, decrement=1e-14,
+            tol=min(self.tol, 1e-10), stall=1e-15, decrement=1e-14, active=polish,
         )
-        return res, fine, prefit_evals
+        return res, fine, prefit_evals, polish
 
     def _prefit(
         self,
@@ -458,7 +475,8 @@ class KernelRegressor:
         qidx = torch.where(k < m[:, None], k, -1).expand(e, width)
         tol, self.tol = self.tol, 1e-2
         try:
-            res, _, _ = self._minimise(xs, ys, m, var, qidx, theta0, lo, hi, native=True, sampled=True)
+            res, _, _, _ = self._minimise(xs, ys, m, var, qidx, theta0, lo, hi, native=True,
+                                          sampled=torch.ones(e, dtype=torch.bool))
         finally:
             self.tol = tol
         shift = (2.0 / 7.0) * torch.log(n.clamp_min(1).double() / m.clamp_min(1).double())
@@ -516,23 +534,25 @@ class KernelRegressor:
             h = 1.06 * std.squeeze(1) * n.clamp_min(1).to(dt)[:, None] ** (-1.0 / 7.0)
             theta0 = torch.log(0.5 / h**2)[:, None, :].expand(e, p, 3)
         qidx = self._query_rows(n, nmax, self.max_loo_queries)
-        sampled = self.max_loo_queries is not None and nmax > self.max_loo_queries
+        limit = self.max_loo_queries
+        sampled = n > limit if limit is not None else torch.zeros(e, dtype=torch.bool)
 
         self._fit_threads = torch.get_num_threads()
         try:
             with _torch_threads(1) if native else contextlib.nullcontext():
-                res, polish, prefit_evals = self._minimise(
+                res, polish, prefit_evals, polished = self._minimise(
                     x, yc, n, var, qidx, theta0, lo, hi, native=native, sampled=sampled, prefit=cold, y_exact=y
                 )
         finally:
             self._fit_threads = None
         iterations, evaluations = res.iterations, res.evaluations
         converged = res.converged
-        if polish is not None:
+        if polish is not None:  # the polished problems take the float64 result
             iterations += polish.iterations
             evaluations += polish.evaluations
-            converged = converged | polish.converged
-            res = polish
+            converged = torch.where(polished, converged | polish.converged, converged)
+            res = type(res)(torch.where(polished[:, None], polish.x, res.x), torch.where(polished, polish.f, res.f),
+                            converged, iterations, evaluations)
         self._log_s = res.x.view(e, p, 3).to(dt)
         self._x, self._y, self._len = x, y, n
         self._batched = bool(batched)
@@ -546,7 +566,7 @@ class KernelRegressor:
             seconds=time.perf_counter() - t0,
             extra={
                 "inv_bandwidth": self.inv_bandwidth,
-                "sampled_queries": self.max_loo_queries if sampled else None,
+                "sampled_queries": self.max_loo_queries if bool(sampled.any()) else None,
                 "converged": converged.view(e, p).all(1),
                 "evaluations": evaluations,
                 "float64_polish": polish is not None,
@@ -623,7 +643,8 @@ class KernelRegressor:
         valid = torch.arange(x.shape[1])[None, :] < n[:, None]
         ymean, _ = masked_mean_std(y, valid)
         yc = torch.where(valid[..., None], y - ymean, torch.zeros((), dtype=x.dtype))
-        qidx = self._query_rows(n, x.shape[1], max_queries)
+        self._loo_draws += 1  # each call draws a new sample (fits use draw 0)
+        qidx = self._query_rows(n, x.shape[1], max_queries, draw=self._loo_draws)
         f, _ = self._loo(x, yc, n, self._log_s.to(x.dtype), qidx, self._use_native(x.dtype))
         per_exp = torch.where(n >= 2, f.mean(1).to(x.dtype), torch.full((), float("nan"), dtype=x.dtype))
         return per_exp if bool(batched) else float(per_exp[0])

@@ -1,0 +1,116 @@
+"""Counter-based noise: random numbers that are a pure function of (key, counter, position).
+
+A ``torch.Generator`` shared by a batch hands out numbers in the order they are asked for, so a row's noise
+depends on what else is in the batch and on how long the batch ran. :class:`CounterNoise` gives every row
+of a batch its own key; the number at step ``t`` and position ``i`` of that row is
+``hash(key, t, i)`` — the same whether the row runs alone or beside a thousand others, whichever steps the
+others take, and with nothing to save for an exact resume. Experiments spread over processes (or
+machines) therefore draw exactly the numbers they would have drawn in one batch.
+
+The hash is Wellons' 32-bit ``lowbias32`` finaliser applied in a chain over the key's two halves, the
+counter and the position, in int64 arithmetic that never overflows; two 32-bit outputs make a normal by
+Box-Muller (in float64, returned as float32).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+
+__all__ = ["CounterNoise", "mix_key"]
+
+_M32 = 0xFFFFFFFF
+_GOLDEN = 0x9E3779B9
+
+
+def _mul32(x: torch.Tensor, c: int) -> torch.Tensor:
+    """``x · c mod 2^32`` for ``0 ≤ x < 2^32`` without int64 overflow (the constant split in 16-bit halves)."""
+    lo, hi = c & 0xFFFF, c >> 16
+    return (x * lo + (((x * hi) & 0xFFFF) << 16)) & _M32
+
+
+def _lowbias32(x: torch.Tensor) -> torch.Tensor:
+    x = x ^ (x >> 16)
+    x = _mul32(x, 0x7FEB352D)
+    x = x ^ (x >> 15)
+    x = _mul32(x, 0x846CA68B)
+    return x ^ (x >> 16)
+
+
+def mix_key(*parts: int) -> int:
+    """One 63-bit key from integers (e.g. ``seed, stream, round``), order-sensitive.
+
+    >>> mix_key(3, 1, 0) == mix_key(3, 1, 0), mix_key(3, 1, 0) == mix_key(3, 0, 1)
+    (True, False)
+    """
+    h = 0x6A09E667F3BCC909
+    for p in parts:
+        h ^= int(p) & 0xFFFFFFFFFFFFFFFF
+        h = (h * 0x100000001B3) & 0xFFFFFFFFFFFFFFFF
+        h ^= h >> 29
+    return h & 0x7FFFFFFFFFFFFFFF
+
+
+class CounterNoise:
+    """Per-row noise streams for a batch whose leading dims are ``keys.shape``.
+
+    keys: int64 ``[*lead]`` (any values; one per row, e.g. per experiment). ``normal(t, shape)`` returns
+    standard normals of ``shape = (*lead, *rest)``: entry ``(r, i)`` depends only on ``keys[r]``, the
+    counter ``t`` and the flat position ``i`` within ``rest``.
+
+    >>> a = CounterNoise(torch.tensor([7, 8])).normal(0, (2, 3))
+    >>> b = CounterNoise(torch.tensor([8])).normal(0, (1, 3))
+    >>> torch.equal(a[1:], b)  # row 8 is the same alone and in a batch
+    True
+    """
+
+    def __init__(self, keys: torch.Tensor | Sequence[int]) -> None:
+        keys = torch.as_tensor(keys, dtype=torch.int64)
+        self.keys = keys
+        self._lo = _lowbias32(keys & _M32)
+        self._hi = _lowbias32(((keys >> 32) & _M32) ^ _GOLDEN)
+        self._pos: dict[tuple[tuple[int, ...], int], torch.Tensor] = {}  # hashed positions, per shape
+
+    @property
+    def lead_shape(self) -> torch.Size:
+        return self.keys.shape
+
+    def derive(self, tag: int) -> CounterNoise:
+        """Independent streams for another purpose: keys hashed with ``tag``."""
+        k = _lowbias32(_lowbias32(self.keys & _M32) ^ (int(tag) & _M32))
+        k2 = _lowbias32(((self.keys >> 32) & _M32) ^ _lowbias32(torch.tensor(int(tag) & _M32) + 1))
+        return CounterNoise((k2 << 31) ^ k)
+
+    def select(self, index: torch.Tensor) -> CounterNoise:
+        """The streams of rows ``index`` (along the first lead dim)."""
+        return CounterNoise(self.keys[index])
+
+    def bits(self, t: int, shape: Sequence[int], lane: int = 0) -> torch.Tensor:
+        """Uniform 32-bit integers (int64 in ``[0, 2^32)``) of ``shape = (*lead, *rest)``."""
+        lead = self.keys.shape
+        shape = tuple(int(s) for s in shape)
+        if shape[: len(lead)] != tuple(lead):
+            raise ValueError(f"shape {shape} must start with the keys' shape {tuple(lead)}")
+        rest = shape[len(lead):]
+        pos = self._pos.get((rest, lane))
+        if pos is None:
+            pos = _lowbias32(torch.arange(math.prod(rest), dtype=torch.int64).reshape(rest) * 2 + int(lane))
+            self._pos[(rest, lane)] = pos
+        view = (*lead, *([1] * len(rest)))
+        h = self._lo ^ _lowbias32(torch.tensor((int(t) * _GOLDEN) & _M32))
+        h = _lowbias32(h ^ self._hi)  # [*lead]: one hash per row and step
+        return _lowbias32(h.reshape(view) ^ pos)
+
+    def uniform(self, t: int, shape: Sequence[int], lane: int = 0) -> torch.Tensor:
+        """Uniforms in (0, 1), float64."""
+        return (self.bits(t, shape, lane).to(torch.float64) + 0.5) * (1.0 / 2**32)
+
+    def normal(self, t: int, shape: Sequence[int], *, out: torch.Tensor | None = None) -> torch.Tensor:
+        """Standard normals of ``shape`` (float32), or written into ``out``."""
+        u1, u2 = self.uniform(t, shape, 0), self.uniform(t, shape, 1)
+        z = torch.sqrt(-2.0 * torch.log(u1)) * torch.cos((2.0 * math.pi) * u2)
+        if out is None:
+            return z.to(torch.float32)
+        return out.copy_(z)
