@@ -39,6 +39,15 @@ def _lowbias32(x: torch.Tensor) -> torch.Tensor:
     return x ^ (x >> 16)
 
 
+def _lowbias32_int(x: int) -> int:
+    """:func:`_lowbias32` on a Python int (no tensor ops for per-step constants)."""
+    x ^= x >> 16
+    x = (x * 0x7FEB352D) & _M32
+    x ^= x >> 15
+    x = (x * 0x846CA68B) & _M32
+    return x ^ (x >> 16)
+
+
 def mix_key(*parts: int) -> int:
     """One 63-bit key from integers (e.g. ``seed, stream, round``), order-sensitive.
 
@@ -71,7 +80,7 @@ class CounterNoise:
         self.keys = keys
         self._lo = _lowbias32(keys & _M32)
         self._hi = _lowbias32(((keys >> 32) & _M32) ^ _GOLDEN)
-        self._pos: dict[tuple[tuple[int, ...], int], torch.Tensor] = {}  # hashed positions, per shape
+        self._pos: dict[tuple[int, ...], torch.Tensor] = {}  # hashed positions, per trailing shape
 
     @property
     def lead_shape(self) -> torch.Size:
@@ -80,37 +89,36 @@ class CounterNoise:
     def derive(self, tag: int) -> CounterNoise:
         """Independent streams for another purpose: keys hashed with ``tag``."""
         k = _lowbias32(_lowbias32(self.keys & _M32) ^ (int(tag) & _M32))
-        k2 = _lowbias32(((self.keys >> 32) & _M32) ^ _lowbias32(torch.tensor(int(tag) & _M32) + 1))
+        k2 = _lowbias32(((self.keys >> 32) & _M32) ^ (_lowbias32_int(int(tag) & _M32) + 1))
         return CounterNoise((k2 << 31) ^ k)
 
     def select(self, index: torch.Tensor) -> CounterNoise:
         """The streams of rows ``index`` (along the first lead dim)."""
         return CounterNoise(self.keys[index])
 
-    def bits(self, t: int, shape: Sequence[int], lane: int = 0) -> torch.Tensor:
-        """Uniform 32-bit integers (int64 in ``[0, 2^32)``) of ``shape = (*lead, *rest)``."""
+    def bits(self, t: int, shape: Sequence[int]) -> torch.Tensor:
+        """Uniform 32-bit integers (int64 in ``[0, 2^32)``) of ``(*shape, 2)`` (``shape = (*lead, *rest)``)."""
         lead = self.keys.shape
         shape = tuple(int(s) for s in shape)
         if shape[: len(lead)] != tuple(lead):
             raise ValueError(f"shape {shape} must start with the keys' shape {tuple(lead)}")
         rest = shape[len(lead):]
-        pos = self._pos.get((rest, lane))
-        if pos is None:
-            pos = _lowbias32(torch.arange(math.prod(rest), dtype=torch.int64).reshape(rest) * 2 + int(lane))
-            self._pos[(rest, lane)] = pos
-        view = (*lead, *([1] * len(rest)))
-        h = self._lo ^ _lowbias32(torch.tensor((int(t) * _GOLDEN) & _M32))
+        pos = self._pos.get(rest)
+        if pos is None:  # positions (and the two lanes) hashed once per shape
+            pos = _lowbias32(torch.arange(2 * math.prod(rest), dtype=torch.int64).reshape(*rest, 2))
+            self._pos[rest] = pos
+        h = _lowbias32(self._lo ^ _lowbias32_int((int(t) * _GOLDEN) & _M32))
         h = _lowbias32(h ^ self._hi)  # [*lead]: one hash per row and step
-        return _lowbias32(h.reshape(view) ^ pos)
+        return _lowbias32(h.reshape(*lead, *([1] * (len(rest) + 1))) ^ pos)
 
-    def uniform(self, t: int, shape: Sequence[int], lane: int = 0) -> torch.Tensor:
-        """Uniforms in (0, 1), float64."""
-        return (self.bits(t, shape, lane).to(torch.float64) + 0.5) * (1.0 / 2**32)
+    def uniform(self, t: int, shape: Sequence[int]) -> torch.Tensor:
+        """Uniforms in (0, 1) of ``(*shape, 2)``, float64."""
+        return (self.bits(t, shape).to(torch.float64) + 0.5) * (1.0 / 2**32)
 
     def normal(self, t: int, shape: Sequence[int], *, out: torch.Tensor | None = None) -> torch.Tensor:
         """Standard normals of ``shape`` (float32), or written into ``out``."""
-        u1, u2 = self.uniform(t, shape, 0), self.uniform(t, shape, 1)
-        z = torch.sqrt(-2.0 * torch.log(u1)) * torch.cos((2.0 * math.pi) * u2)
+        u = self.uniform(t, shape)
+        z = torch.sqrt(-2.0 * torch.log(u[..., 0])) * torch.cos((2.0 * math.pi) * u[..., 1])
         if out is None:
             return z.to(torch.float32)
         return out.copy_(z)

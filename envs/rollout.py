@@ -76,6 +76,9 @@ def _as_callable(policy: Policy | TensorDictModuleBase) -> Policy:
     return policy
 
 
+_NOISE_CHUNK = 32  # steps of counter-based noise drawn per call (fixed: the numbers depend on it)
+
+
 def rollout_from_state(
     act_fn: StateFeedback,
     goals: torch.Tensor,
@@ -151,8 +154,11 @@ def rollout_from_state(
                 torch.clamp(action, c.act_low, c.act_high, out=act_t)  # the executed command
                 if noise is None:
                     step_noise.normal_(generator=generator)
-                else:
-                    noise.normal(t, step_noise.shape, out=step_noise)
+                else:  # drawn _NOISE_CHUNK steps at a time (step t: counter t // chunk, slot t % chunk)
+                    if t % _NOISE_CHUNK == 0:
+                        chunk = noise.normal(t // _NOISE_CHUNK, (*batch, _NOISE_CHUNK, NOISE_DIM))
+                        chunk = chunk.movedim(-2, 0).contiguous()
+                    step_noise.copy_(chunk[t % _NOISE_CHUNK])
                 state, obs, _ = segway_step(state, act_t, step_noise, c, clip=False, out=out_t)
                 n = t + 1
                 if t % 4 == 3:

@@ -182,10 +182,12 @@ class Demonstrator:
         g = self.rng
         streams = None if noise_keys is None else CounterNoise(noise_keys)
 
+        derived = {} if streams is None else {tag: streams.derive(tag) for tag in (1, 3, 4)}
+
         def normal(tag: int, shape: tuple[int, ...], t: int = 0) -> torch.Tensor:
             if streams is None:
                 return torch.randn(shape, generator=g)
-            return streams.derive(tag).normal(t, shape)
+            return derived[tag].normal(t, shape)
 
         v_max, v_min, w_max = self._limits()
         factors = torch.exp(p.gain_spread * normal(1, (*batch, 3)))
@@ -196,7 +198,7 @@ class Demonstrator:
             speed = v_max * (1.0 - p.speed_spread * torch.rand(batch, generator=g))
             delay = torch.randint(p.delay_steps_min, p.delay_steps_max + 1, batch, generator=g)
         else:
-            u = streams.derive(2).uniform(0, (*batch, 2))
+            u = streams.derive(2).uniform(0, batch)  # [*batch, 2]
             speed = v_max * (1.0 - p.speed_spread * u[..., 0].to(torch.float32))
             delay = p.delay_steps_min + torch.floor(u[..., 1] * n_delays).to(torch.int64).clamp_max(n_delays - 1)
         tremor_std = torch.tensor([p.tremor_v_mps, p.tremor_w_radps])
@@ -208,6 +210,9 @@ class Demonstrator:
             "tremor": tremor_std * normal(3, (*batch, 2)),
             "released": torch.zeros(batch, dtype=torch.bool),
         }
+
+        # with streams, the whole episode's joystick noise in one draw
+        shakes = None if streams is None else derived[4].normal(0, (*batch, self.max_steps, 2))
 
         def act(obs: torch.Tensor, state: SegwayState, t: int) -> torch.Tensor:
             history[t, ..., :3] = state.pose
@@ -238,7 +243,7 @@ class Demonstrator:
                 near_radius_m=p.near_radius_m,
                 k_heading=p.k_heading * factors[..., 1],
             )
-            shake = innov * tremor_std * normal(4, (*batch, 2), t)
+            shake = innov * tremor_std * (normal(4, (*batch, 2), t) if shakes is None else shakes[..., t, :])
             mem["tremor"] = p.tremor_corr * mem["tremor"] + shake
             cmd = torch.round((cmd + mem["tremor"]) / quantum) * quantum
             return torch.where(mem["released"].unsqueeze(-1), 0.0, cmd)

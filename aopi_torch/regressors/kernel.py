@@ -345,7 +345,7 @@ class KernelRegressor:
 
         sampled = n > limit
         streams = CounterNoise(torch.tensor([mix_key(self.seed, int(k), draw) for k in n.tolist()], dtype=torch.int64))
-        keys = torch.where(sampled[:, None], streams.uniform(0, (n.shape[0], max_rows)),
+        keys = torch.where(sampled[:, None], streams.uniform(0, (n.shape[0], max_rows))[..., 0],
                            idx.to(torch.float64) / (max_rows + 1))  # unsampled: rows in order
         keys = keys.masked_fill(idx >= n[:, None], 2.0)
         order = torch.argsort(keys, dim=1, stable=True)[:, :limit]
