@@ -30,10 +30,16 @@ So ``base`` is exactly every variant's starting policy, and ``fb_h``'s dataset a
 rounds *is* ``m_demo``'s dataset after that many runs — the source's "seeded with an intermediate version of
 M-Demo (after 23 practice runs)".
 
-Random streams: goal sets are drawn per seed (independent of what else is in the batch); the simulator's and
-the teacher's noise come from generators seeded from the whole seed list, so one seed's numbers depend on
-which other seeds share its batch (a batch is reproducible as a whole — and, with ``checkpoint_dir``,
-resumable bit for bit after a kill: every generator's state is checkpointed, see :mod:`aopi_torch.checkpoint`).
+Random streams are per seed: goal sets come from each seed's own generators, and the simulator's and the
+demonstrator's noise from counter-based streams (:class:`~aopi_torch.envs.noise.CounterNoise`) keyed by
+``(seed, purpose, count)`` — demonstrations by the run they are given at, practice executions by the run,
+evaluations by the experiment's runs done. So the variants of a seed share their noise (common random
+numbers: a policy evaluated twice gets the same score, and every variant's run-0 score is Base's), and a
+seed's demonstrations, Base and the kernel's fits do not depend on the other seeds in the batch. With the
+knn regressor a seed's whole run is bit-identical alone and in any batch; with the kernel regressor the
+closed loop can amplify last-bit differences (vectorised ``sin``/``cos``/``exp`` round a tensor's tail
+differently), so its feedback runs agree in distribution, not bit for bit. A batch is reproducible as a whole
+and, with ``checkpoint_dir``, resumable bit for bit after a kill (see :mod:`aopi_torch.checkpoint`).
 """
 
 from __future__ import annotations
