@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from .base import Teacher
+from .combined import CombinedTeacher, make_teacher
 from .demo_files import load_demonstrations, save_demonstrations
 from .demonstrator import Demonstrator, DemonstratorParams
 from .log import AdviceLog, execution_fingerprint, read_advice_log
@@ -12,10 +13,12 @@ from .scripted import ScriptedTeacher
 __all__: list[str] = []
 __all__ += [
     "AdviceLog",
+    "CombinedTeacher",
     "RecordedTeacher",
     "ScriptedTeacher",
     "Teacher",
     "execution_fingerprint",
+    "make_teacher",
     "read_advice_log",
 ]
 __all__ += ["Demonstrator", "DemonstratorParams", "load_demonstrations", "save_demonstrations"]

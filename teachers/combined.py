@@ -1,0 +1,96 @@
+"""Building the trainer's teacher by name, and combining an advisor with a separate demonstrator.
+
+``make_teacher("scripted" | "recorded", seed=...)`` is what ``aopi train --teacher`` and the Trainer's
+default use; :class:`CombinedTeacher` pairs, e.g., recorded advice with scripted demonstrations.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from tensordict import TensorDict
+
+from aopi_torch.experiments import mix_seeds
+
+__all__ = ["CombinedTeacher", "make_teacher"]
+
+
+class CombinedTeacher:
+    """A teacher whose advice and demonstrations come from two objects (e.g. recorded advice, scripted demos).
+
+    advisor: has ``advise(rollout, *, run)``; demonstrator: has ``demonstrate(goals)``; log: an optional
+    ``AdviceLog`` every advice is written to.
+
+    >>> class Quiet:
+    ...     def advise(self, rollout, *, run):
+    ...         from aopi_torch.f3mrp import empty_advice
+    ...         return empty_advice()
+    >>> CombinedTeacher(Quiet(), None).advise(None, run=1).batch_size
+    torch.Size([0])
+    """
+
+    def __init__(self, advisor: Any, demonstrator: Any, *, log: Any = None) -> None:
+        self.advisor = advisor
+        self.demonstrator = demonstrator
+        self.log = log
+        ops = getattr(advisor, "operators", None)
+        if ops is not None:
+            self.operators = ops
+
+    def advise(self, rollout: TensorDict, *, run: int) -> TensorDict:
+        advice = self.advisor.advise(rollout, run=run)
+        if self.log is not None and advice.batch_size[0] > 0:
+            self.log.write(rollout, advice, run=run)
+        return advice
+
+    def demonstrate(self, goals: torch.Tensor, *, noise_keys: torch.Tensor | None = None) -> TensorDict:
+        from .base import demonstrate_with_keys
+
+        return demonstrate_with_keys(self.demonstrator, goals, noise_keys)
+
+    def rng_state(self) -> dict[str, Any]:
+        """Both parts' ``rng_state()`` (a part without one is refused: it could not be resumed)."""
+        out = {}
+        for name, part in (("advisor", self.advisor), ("demonstrator", self.demonstrator)):
+            if part is not None and not callable(getattr(part, "rng_state", None)):
+                raise TypeError(f"{name} {type(part).__name__} has no rng_state(): it cannot be checkpointed")
+            out[name] = None if part is None else part.rng_state()
+        return out
+
+    def set_rng_state(self, state: dict[str, Any]) -> None:
+        for name, part in (("advisor", self.advisor), ("demonstrator", self.demonstrator)):
+            if part is not None:
+                part.set_rng_state(state[name])
+
+
+def make_teacher(
+    name: str,
+    *,
+    seed: int,
+    env_params: Any = None,
+    advice_log: str | None = None,
+    record_advice: str | None = None,
+) -> Any:
+    """Build a named teacher: ``"scripted"`` (scripted demonstrator and advisor) or ``"recorded"``
+    (advice replayed from the JSONL ``advice_log``, demonstrations from the scripted demonstrator).
+    ``record_advice``: a JSONL path every advice given is appended to (replayable with ``"recorded"``).
+
+    >>> make_teacher("recorded", seed=0)
+    Traceback (most recent call last):
+    ...
+    ValueError: the recorded teacher needs an advice log (advice_log=...)
+    """
+    from . import AdviceLog, RecordedTeacher, ScriptedTeacher
+    from .demonstrator import Demonstrator
+
+    if name not in ("scripted", "recorded"):
+        raise ValueError(f"unknown teacher {name!r}; choose 'scripted' or 'recorded'")
+    if name == "recorded" and advice_log is None:
+        raise ValueError("the recorded teacher needs an advice log (advice_log=...)")
+    kw: dict[str, Any] = {} if env_params is None else {"robot": env_params}
+    demonstrator = Demonstrator(seed=mix_seeds([seed], salt=3), **kw)
+    log = AdviceLog(record_advice) if record_advice is not None else None
+    if name == "scripted":
+        return ScriptedTeacher(demonstrator=demonstrator, seed=mix_seeds([seed], salt=4), log=log)
+    return CombinedTeacher(RecordedTeacher(advice_log), demonstrator, log=log)
