@@ -271,8 +271,7 @@ class KernelRegressor:
         self.backend = backend
         self.num_threads = num_threads
         self.seed = int(seed)
-        self._generator = torch.Generator().manual_seed(self.seed)
-        self._loo_draws = 0
+        self._loo_draws = 0  # loocv_mse(max_queries=...) samples drawn (fits hash their own, draw 0)
         self._log_s: torch.Tensor | None = None  # [E, P, 3]
         self._x: torch.Tensor | None = None  # [E, N, 3], valid rows first
         self._y: torch.Tensor | None = None  # [E, N, 2]
@@ -650,8 +649,9 @@ class KernelRegressor:
         return per_exp if bool(batched) else float(per_exp[0])
 
     def state_dict(self) -> dict[str, Any]:
-        """Config plus tensors (Σ⁻¹ and the fitted data, so ``predict`` works after loading; the sampled-LOO
-        generator's state, so a re-fit after loading draws what it would have drawn)."""
+        """Config plus tensors (Σ⁻¹ and the fitted data, so ``predict`` works after loading). A fit's sampled
+        LOO rows are hashed from (seed, row count), so a re-fit after loading draws what it would have drawn;
+        ``loo_draws`` keeps :meth:`loocv_mse`'s sample counter."""
         config = {
             "per_output": self.per_output,
             "max_iter": self.max_iter,
@@ -663,7 +663,7 @@ class KernelRegressor:
             "seed": self.seed,
         }
         state: dict[str, Any] = {"kind": "kernel", "config": config, "batched": self._batched,
-                                 "generator": self._generator.get_state()}
+                                 "loo_draws": self._loo_draws}
         if self._log_s is not None:
             state.update(log_s=self._log_s.clone(), obs=self._x, act=self._y, lengths=self._len)
         return state
@@ -676,8 +676,7 @@ class KernelRegressor:
         cfg["inv_bandwidth_bounds"] = tuple(cfg["inv_bandwidth_bounds"])
         self.__init__(**cfg)  # type: ignore[misc]
         self._batched = bool(state["batched"])
-        if "generator" in state:  # absent in states saved before it was recorded
-            self._generator.set_state(torch.as_tensor(state["generator"]))
+        self._loo_draws = int(state.get("loo_draws", 0))  # (a "generator" entry of older states is unused)
         if "log_s" in state:
             log_s, x, y, n = (torch.as_tensor(state[k]) for k in ("log_s", "obs", "act", "lengths"))
             e = x.shape[0]
