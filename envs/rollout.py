@@ -22,9 +22,9 @@ recording under ``torch.inference_mode()`` on one intra-op thread (both restored
 
 from __future__ import annotations
 
+import contextlib
 import math
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -44,6 +44,7 @@ from .segway import (
     positioning_reward,
     segway_step,
 )
+from .threads import intra_op_threads
 
 __all__ = ["Policy", "final_pose", "rollout", "rollout_from_state", "single_thread"]
 
@@ -53,16 +54,10 @@ Policy = Callable[[torch.Tensor], torch.Tensor]
 StateFeedback = Callable[[torch.Tensor, SegwayState, int], torch.Tensor]
 
 
-@contextmanager
-def single_thread() -> Iterator[None]:
+def single_thread() -> contextlib.AbstractContextManager[None]:
     """Run the enclosed torch code on one intra-op thread (best for these small per-step kernels,
     and robust when another process holds a core); the previous setting is restored."""
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(old)
+    return intra_op_threads(1)
 
 
 def _as_callable(policy: Policy | TensorDictModuleBase) -> Policy:

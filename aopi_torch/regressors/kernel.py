@@ -22,11 +22,11 @@ from __future__ import annotations
 
 import contextlib
 import time
-from collections.abc import Iterator
 from typing import Any, Literal
 
 import torch
 
+from ..envs.threads import intra_op_threads
 from ._inputs import fit_inputs, masked_mean_std, query_inputs
 from ._kernel_native import Layout, library, nw_loo, nw_loo_hess, nw_predict, sort_dim, sorted_layout
 from ._kernel_optim import MinimizeResult, minimize_bfgs, minimize_newton
@@ -39,24 +39,6 @@ _PAIRS_PER_CHUNK = 1 << 20  # torch path: query rows per chunk so that E·rows·
 _POLISH_PAIRS = 1 << 21  # experiments whose full LOO has at most this many kernel pairs end with a float64 polish
 _MAX_STEP = 2.0  # the largest change of any log s in one Newton iteration
 _PREFIT_ROWS = 256  # polished cold fits of more than twice this many rows start from a subsample's fit
-
-
-@contextlib.contextmanager
-def _torch_threads(n: int) -> Iterator[None]:
-    """Run torch ops with ``n`` intra-op threads, restoring the previous count afterwards.
-
-    The native fit does many tiny tensor ops between kernel calls; with 2 intra-op threads on a loaded
-    2-core machine each op waits for a descheduled worker (measured: 0.35 s vs 0.06 s for one fit).
-    """
-    old = torch.get_num_threads()
-    if old == n:
-        yield
-        return
-    torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(old)
 
 
 def kernel_weights(
@@ -538,7 +520,7 @@ class KernelRegressor:
 
         self._fit_threads = torch.get_num_threads()
         try:
-            with _torch_threads(1) if native else contextlib.nullcontext():
+            with intra_op_threads(1) if native else contextlib.nullcontext():
                 res, polish, prefit_evals, polished = self._minimise(
                     x, yc, n, var, qidx, theta0, lo, hi, native=native, sampled=sampled, prefit=cold, y_exact=y
                 )

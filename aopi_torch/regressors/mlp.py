@@ -7,15 +7,14 @@ layer is one ``torch.baddbmm``; the loss is the sum of the per-experiment masked
 
 from __future__ import annotations
 
-import contextlib
 import itertools
 import math
 import time
-from collections.abc import Iterator
 from typing import Any
 
 import torch
 
+from ..envs.threads import intra_op_threads
 from ._inputs import fit_inputs, masked_mean_std, query_inputs
 from .base import FitReport, register
 
@@ -25,20 +24,6 @@ _GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
 # below this many multiply-adds per hidden-layer pass, intra-op threads cost more than they save
 # (measured: a 2-experiment, 40-row fit ran 50x slower on 2 busy cores with 2 threads than with 1)
 _SMALL_WORK = 1 << 22
-
-
-@contextlib.contextmanager
-def _intra_op_threads(n: int) -> Iterator[None]:
-    """Run the block with ``n`` torch intra-op threads, then restore the previous count."""
-    before = torch.get_num_threads()
-    if n == before:
-        yield
-        return
-    torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
 
 
 def _holdout_rows(mask: torch.Tensor, fraction: float, seed: int) -> torch.Tensor:
@@ -186,7 +171,7 @@ class MLPRegressor:
         threads = self.num_threads or (
             1 if e * x.shape[1] * self.hidden**2 < _SMALL_WORK else torch.get_num_threads()
         )
-        with _intra_op_threads(threads):
+        with intra_op_threads(threads):
             for _ in range(self.epochs):
                 opt.zero_grad(set_to_none=True)
                 err = ((self._forward(params, x) - y) ** 2).mean(dim=-1)  # [E, N]
