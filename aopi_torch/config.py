@@ -13,6 +13,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+from .io import atomic_write, read_json
+
 __all__ = ["DEFAULT_PRACTICE_RUNS", "VARIANTS", "TrainConfig", "Variant"]
 
 Variant = Literal["base", "fb", "fb_h", "m_demo"]
@@ -111,8 +113,15 @@ class TrainConfig:
         return cls(**d)
 
     def save(self, path: str | Path) -> None:
-        Path(path).write_text(json.dumps(self.to_dict(), indent=2, sort_keys=True) + "\n")
+        """Write the config as JSON, atomically (a failed write leaves the previous file whole)."""
+        atomic_write(path, json.dumps(self.to_dict(), indent=2, sort_keys=True) + "\n")
 
     @classmethod
     def load(cls, path: str | Path) -> TrainConfig:
-        return cls.from_dict(json.loads(Path(path).read_text()))
+        """Read a config written by :meth:`save`; any problem is one ``ValueError`` line naming the file."""
+        raw = read_json(path, expect=dict, what="training config")
+        try:
+            return cls.from_dict(raw)
+        except (ValueError, TypeError, KeyError, OverflowError) as err:
+            msg = str(err).splitlines()[0] if str(err) else type(err).__name__
+            raise ValueError(f"{path}: invalid training config ({msg})") from None

@@ -16,16 +16,17 @@ full, so a practice run costs O(rows added), not O(N).
 
 from __future__ import annotations
 
-import hashlib
 import json
+import math
 import os
-import shutil
 from enum import IntEnum
 from pathlib import Path
 from typing import Any
 
 import torch
 from tensordict import TensorDict
+
+from .io import atomic_folder, atomic_write, read_json, sha256_file
 
 __all__ = ["Dataset", "Source"]
 
@@ -42,14 +43,6 @@ class Source(IntEnum):
     DEMO = 0
     CORRECTION = 1
     MORE_DEMO = 2
-
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 class Dataset:
@@ -309,7 +302,9 @@ class Dataset:
 
         The manifest records the format name and version, ``E``, the dims, the lengths, and each key's
         dtype, shape, byte count and sha256, so :meth:`load` can refuse a file that does not match.
-        An existing Dataset directory is overwritten; any other non-empty directory is refused.
+        The folder is written beside ``path`` and swapped in whole (:func:`aopi_torch.io.atomic_folder`),
+        so a failed save leaves an earlier Dataset there intact. An existing Dataset directory is
+        replaced; any other non-empty directory is refused.
 
         >>> import tempfile
         >>> ds = Dataset.from_tensors(torch.ones(3, 3), torch.ones(3, 2))
@@ -324,43 +319,45 @@ class Dataset:
                 raise ValueError(f"cannot save Dataset to {path}: exists and is not a directory")
             if any(path.iterdir()) and not (path / _MANIFEST).is_file():
                 raise ValueError(f"cannot save Dataset to {path}: non-empty directory without {_MANIFEST}")
-            (path / _MANIFEST).unlink(missing_ok=True)  # an interrupted save leaves no valid manifest
-            shutil.rmtree(path / _DATA_DIR, ignore_errors=True)
-        path.mkdir(parents=True, exist_ok=True)
         rows = self.max_length
         prefix = self.data[:, :rows].contiguous()
-        prefix.memmap(path / _DATA_DIR)
-        keys: dict[str, Any] = {}
-        for key, (dtype, shape) in self._expected_fields(rows).items():
-            file = path / _DATA_DIR / f"{key}.memmap"
-            nbytes = prefix[key].numel() * prefix[key].element_size()
-            keys[key] = {
-                "dtype": str(dtype).removeprefix("torch."),
-                "shape": shape,
-                "bytes": nbytes,
-                "sha256": _sha256(file) if nbytes else None,
+        with atomic_folder(path) as tmp:
+            prefix.memmap(tmp / _DATA_DIR)
+            keys: dict[str, Any] = {}
+            for key, (dtype, shape) in self._expected_fields(rows).items():
+                file = tmp / _DATA_DIR / f"{key}.memmap"
+                nbytes = prefix[key].numel() * prefix[key].element_size()
+                keys[key] = {
+                    "dtype": str(dtype).removeprefix("torch."),
+                    "shape": shape,
+                    "bytes": nbytes,
+                    "sha256": sha256_file(file) if nbytes else None,
+                }
+            manifest = {
+                "format": FORMAT_NAME,
+                "version": FORMAT_VERSION,
+                "num_experiments": self.num_experiments,
+                "obs_dim": self.obs_dim,
+                "act_dim": self.act_dim,
+                "rows": rows,
+                "lengths": self.length.tolist(),
+                "keys": keys,
+                # tensordict's own description of the memmap: not read here, but kept consistent for
+                # readers that use TensorDict.load_memmap
+                "memmap_meta_sha256": sha256_file(tmp / _DATA_DIR / "meta.json"),
             }
-        manifest = {
-            "format": FORMAT_NAME,
-            "version": FORMAT_VERSION,
-            "num_experiments": self.num_experiments,
-            "obs_dim": self.obs_dim,
-            "act_dim": self.act_dim,
-            "rows": rows,
-            "lengths": self.length.tolist(),
-            "keys": keys,
-        }
-        tmp = path / (_MANIFEST + ".tmp")
-        tmp.write_text(json.dumps(manifest, indent=1))
-        tmp.replace(path / _MANIFEST)  # the manifest appears only once the data is complete
+            atomic_write(tmp / _MANIFEST, json.dumps(manifest, indent=1))
 
     @classmethod
     def load(cls, path: str | os.PathLike[str], *, verify: bool = True) -> Dataset:
         """Read a Dataset written by :meth:`save`; capacity is ``max(L, 1)`` (it grows on append).
 
         A missing or unreadable manifest, another format or version, lengths outside ``[0, L]``,
-        a key, dtype or shape that does not match, a truncated file, or (``verify=True``) a sha256
-        mismatch raises a one-line ``ValueError`` naming ``path`` and the problem.
+        a key, dtype or shape that does not match, a truncated file, non-finite observations or actions,
+        or (``verify=True``) a sha256 mismatch raises a one-line ``ValueError`` naming ``path`` and the
+        problem. Every size is checked against the files on disk before anything is allocated, and the data
+        files are read as the raw bytes the manifest describes (the memmap's own ``meta.json`` is not
+        trusted), so no manifest can make the reader allocate more than the files hold.
         """
         path = Path(path)
 
@@ -371,11 +368,9 @@ class Dataset:
         if not manifest_file.is_file():
             raise refuse(f"no {_MANIFEST} (not a saved Dataset)")
         try:
-            manifest = json.loads(manifest_file.read_text())
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
-            raise refuse(
-                f"unreadable {_MANIFEST} ({type(err).__name__}: {str(err).splitlines()[0]})"
-            ) from None
+            manifest = read_json(manifest_file)
+        except ValueError as err:
+            raise refuse(f"unreadable {_MANIFEST} ({str(err).removeprefix(str(manifest_file)).lstrip(':( ')})") from None
         if not isinstance(manifest, dict) or manifest.get("format") != FORMAT_NAME:
             got = manifest.get("format") if isinstance(manifest, dict) else type(manifest).__name__
             raise refuse(f"format is {got!r}, expected {FORMAT_NAME!r}")
@@ -383,36 +378,48 @@ class Dataset:
             raise refuse(
                 f"format version {manifest.get('version')!r} is not supported (expected {FORMAT_VERSION})"
             )
+
+        def count(name: str, value: Any) -> int:
+            if type(value) is not int:
+                raise refuse(f"manifest field {name} must be an integer, got {value!r:.40}")
+            return value
+
         try:
-            e = int(manifest["num_experiments"])
-            obs_dim, act_dim = int(manifest["obs_dim"]), int(manifest["act_dim"])
-            rows = int(manifest["rows"])
-            lengths = [int(v) for v in manifest["lengths"]]
+            e = count("num_experiments", manifest["num_experiments"])
+            obs_dim, act_dim = count("obs_dim", manifest["obs_dim"]), count("act_dim", manifest["act_dim"])
+            rows = count("rows", manifest["rows"])
+            if not isinstance(manifest["lengths"], list):
+                raise refuse("manifest field lengths must be a list")
+            lengths = [count("lengths", v) for v in manifest["lengths"]]
+            if not isinstance(manifest["keys"], dict):
+                raise refuse("manifest field keys must be an object")
             keys = dict(manifest["keys"])
-        except (KeyError, TypeError, ValueError) as err:
-            raise refuse(f"manifest field missing or malformed ({type(err).__name__}: {err})") from None
+        except KeyError as err:
+            raise refuse(f"manifest field {err} missing") from None
         if e < 1 or obs_dim < 1 or act_dim < 1 or rows < 0:
             raise refuse(f"manifest has E={e}, obs_dim={obs_dim}, act_dim={act_dim}, rows={rows}")
         if len(lengths) != e:
             raise refuse(f"{len(lengths)} lengths for E={e} experiments")
         if any(v < 0 or v > rows for v in lengths):
-            raise refuse(f"lengths {lengths} outside [0, {rows}] (length > stored capacity)")
+            raise refuse(f"lengths {lengths[:8]} outside [0, {rows}] (length > stored capacity)")
         if rows != max(lengths, default=0):
             raise refuse(f"stored rows {rows} != max(lengths) {max(lengths, default=0)}")
 
-        ds = cls(e, capacity=max(rows, 1), obs_dim=obs_dim, act_dim=act_dim)
-        expected = ds._expected_fields(rows)
+        widths = {"observation": obs_dim, "action": act_dim}
+        expected = {k: (torch.float32, [e, rows, widths[k]]) for k in widths}
+        expected.update({k: (torch.int64, [e, rows]) for k in _INT_KEYS})
         if set(keys) != set(expected):
-            raise refuse(f"keys {sorted(keys)} != expected {sorted(expected)}")
+            raise refuse(f"keys {sorted(keys)[:8]} != expected {sorted(expected)}")
+        files: dict[str, Path] = {}
         for key, (dtype, shape) in expected.items():
             info = keys[key]
             want_dtype = str(dtype).removeprefix("torch.")
             if not isinstance(info, dict) or info.get("dtype") != want_dtype:
                 got = info.get("dtype") if isinstance(info, dict) else info
-                raise refuse(f"key {key!r} has dtype {got!r}, expected {want_dtype!r}")
-            if list(info.get("shape", [])) != shape:
-                raise refuse(f"key {key!r} has shape {info.get('shape')}, expected {shape}")
-            nbytes = int(torch.Size(shape).numel()) * torch.empty((), dtype=dtype).element_size()
+                raise refuse(f"key {key!r} has dtype {got!r:.40}, expected {want_dtype!r}")
+            if info.get("shape") != shape:
+                raise refuse(f"key {key!r} has shape {info.get('shape')!r:.40}, expected {shape}")
+            nbytes = math.prod(shape) * (4 if dtype == torch.float32 else 8)
             file = path / _DATA_DIR / f"{key}.memmap"
             size = file.stat().st_size if file.is_file() else None
             if nbytes and size is None:
@@ -421,22 +428,34 @@ class Dataset:
                 raise refuse(
                     f"data file {file.name} has {size} bytes, expected {nbytes} (truncated or corrupt)"
                 )
-            if verify and nbytes and info.get("sha256") != _sha256(file):
+            if verify and nbytes and info.get("sha256") != sha256_file(file):
                 raise refuse(f"data file {file.name} fails its sha256 check (corrupt)")
-        try:
-            stored = TensorDict.load_memmap(path / _DATA_DIR)
-        except Exception as err:  # noqa: BLE001 - tensordict raises many types for a damaged meta.json
-            raise refuse(
-                f"unreadable memmap ({type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''})"
-            ) from None
+            files[key] = file
+        meta_sha = manifest.get("memmap_meta_sha256")  # absent in Datasets saved by earlier versions
+        if verify and meta_sha is not None:
+            meta = path / _DATA_DIR / "meta.json"
+            if not meta.is_file() or sha256_file(meta) != meta_sha:
+                raise refuse(f"{_DATA_DIR}/meta.json is missing or fails its sha256 check (corrupt)")
+        # sizes agree with the files on disk: allocating is bounded by what is stored
+        ds = cls(e, capacity=max(rows, 1), obs_dim=obs_dim, act_dim=act_dim)
         for key, (dtype, shape) in expected.items():
-            if key not in stored:
-                raise refuse(f"memmap lacks key {key!r}")
-            t = stored[key]
-            if t.dtype != dtype or list(t.shape) != shape:
-                raise refuse(
-                    f"memmap key {key!r} is {t.dtype} {list(t.shape)}, manifest says {dtype} {shape}"
-                )
+            if not math.prod(shape):
+                continue
+            try:
+                raw = bytearray(files[key].read_bytes())
+            except OSError as err:
+                raise refuse(f"data file {files[key].name} unreadable ({err.strerror})") from None
+            if len(raw) != math.prod(shape) * (4 if dtype == torch.float32 else 8):
+                raise refuse(f"data file {files[key].name} changed while it was read")
+            t = torch.frombuffer(raw, dtype=dtype).reshape(shape)
+            if dtype == torch.float32 and not bool(torch.isfinite(t).all()):
+                raise refuse(f"data file {files[key].name} holds non-finite values (NaN / inf)")
             ds.data[key][:, :rows] = t
         ds.length = torch.tensor(lengths, dtype=torch.int64)
+        valid = ds.mask()
+        src = ds.data["source"][:, :rows][valid]
+        if not bool(((src >= 0) & (src < len(Source))).all()):
+            raise refuse(f"source values outside {[int(s) for s in Source]}")
+        if bool((ds.data["operator"][:, :rows][valid] < -1).any()) or bool((ds.data["run"][:, :rows][valid] < 0).any()):
+            raise refuse("operator < -1 or run < 0 in the stored rows")
         return ds

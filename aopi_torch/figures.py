@@ -27,6 +27,8 @@ import torch
 from matplotlib.collections import LineCollection
 from matplotlib.figure import Figure
 
+from .io import atomic_open
+
 __all__ = [
     "POLICY_LABELS",
     "dataset_growth_figure",
@@ -241,7 +243,10 @@ def save_summary_figures(summary: Mapping[str, Any], out_dir: str | os.PathLike,
     ):
         fig = make(summary)
         path = os.path.join(os.fspath(out_dir), name)
-        fig.savefig(path, dpi=dpi)
-        plt.close(fig)
+        try:
+            with atomic_open(path, "wb") as f:  # a failed write leaves the previous figure whole
+                fig.savefig(f, dpi=dpi, format="png")
+        finally:
+            plt.close(fig)
         paths.append(path)
     return paths

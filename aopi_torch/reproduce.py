@@ -29,6 +29,7 @@ from typing import Any
 import torch
 
 from .config import TrainConfig
+from .io import atomic_write, check_writable
 from .logging import TensorBoardLogger
 from .metrics import mean_ci95
 from .trainer import RoundInfo, Trainer, TrainResult, experiment_names
@@ -90,7 +91,7 @@ def build_summary(result: TrainResult) -> dict[str, Any]:
 
 def write_summary(summary: dict[str, Any], path: str | os.PathLike) -> None:
     """Write ``summary`` as indented JSON (keys in schema order)."""
-    Path(path).write_text(json.dumps(summary, indent=2) + "\n")
+    atomic_write(path, json.dumps(summary, indent=2) + "\n")
 
 
 def _fmt_stat(stat: dict[str, Any], scale: float = 1.0, digits: int = 2) -> str:
@@ -136,10 +137,13 @@ def reproduce(
     """Run every (variant, seed) of ``config`` in one batch; write ``summary.json`` and the figures.
 
     out_dir: where ``summary.json``, ``fig4_final_errors.png``, ``fig5_intermediate_errors.png`` and
-    ``fig6_dataset_growth.png`` go (None: nothing written); logdir: TensorBoard root, one run folder per
+    ``fig6_dataset_growth.png`` go (None: nothing written; checked for writability before the run, and
+    each file replaced atomically, so a failed write leaves the previous one whole); logdir: TensorBoard root, one run folder per
     experiment (None: no TensorBoard); checkpoint_dir, checkpoint_every, resume: as in
     :meth:`Trainer.run` (a resumed run writes the same ``summary.json``). Returns ``(summary, result)``.
     """
+    if out_dir is not None:  # before the computation, not after it
+        check_writable(out_dir, kind="folder", what="out_dir")
     names = experiment_names(config.variants, config.seeds)
     with TensorBoardLogger(logdir, names) as logger:
         trainer = Trainer(config, teacher=teacher, regressor=regressor, logger=logger, callback=callback,

@@ -238,7 +238,7 @@ CASES = {
     "truncated_file": "truncated",
     "missing_file": "action.memmap for key 'action' is missing",
     "flipped_byte": "sha256",
-    "memmap_meta_mismatch": "memmap key 'observation'",
+    "memmap_meta_mismatch": "meta.json is missing or fails its sha256 check",
 }
 
 

@@ -1,0 +1,313 @@
+"""Files that survive a crash and files that are checked when read: the one place aopi-torch touches disk.
+
+Writing. :func:`atomic_write` (and :func:`atomic_open`) writes a file under a temporary name in the same
+folder, flushes it to disk and switches it in with ``os.replace``, so a kill or a full disk leaves either the
+previous file whole or the new one whole, never a truncated mix. :func:`atomic_folder` does the same for a
+folder: it is written beside the target (``.NAME.tmp-…``) and swapped in at the end; the previous folder is
+kept whole until the new one is complete. :func:`check_writable` tries an output location *before* a long
+computation (an existing file where a folder is wanted, a read-only mount, ``/dev/null``), so a run never
+fails only at its end. :class:`FolderLock` is an advisory lock (``flock``) released by the kernel when its
+process dies, so a ``kill -9`` never leaves a stale lock.
+
+Reading. :func:`read_json` parses a JSON file and turns every failure (missing, unreadable, not UTF-8, not
+JSON, ``NaN``, the wrong top-level type) into one :class:`ValueError` line naming the file (and the line).
+:func:`sha256_file` is the checksum every manifest uses.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import hashlib
+import json
+import math
+import os
+import shutil
+import tempfile
+import uuid
+from collections.abc import Iterator
+from pathlib import Path
+from typing import IO, Any, Literal
+
+__all__ = [
+    "FolderLock",
+    "atomic_folder",
+    "atomic_open",
+    "atomic_write",
+    "check_writable",
+    "read_json",
+    "sha256_file",
+]
+
+PathLike = str | os.PathLike[str]
+
+
+def _fsync_dir(path: Path) -> None:
+    # a rename is durable only once the folder holding it is flushed; some file systems refuse O_RDONLY dirs
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+@contextlib.contextmanager
+def atomic_open(path: PathLike, mode: Literal["w", "wb"] = "w", *, encoding: str = "utf-8",
+                newline: str | None = None) -> Iterator[IO[Any]]:
+    """Open ``path`` for writing under a temporary name; on a clean exit it replaces ``path`` at once.
+
+    On an exception (a full disk, a kill signal turned into an exception) the temporary file is removed and
+    ``path`` is left as it was.
+
+    >>> import tempfile, os
+    >>> p = os.path.join(tempfile.mkdtemp(), "a.txt")
+    >>> with atomic_open(p) as f:
+    ...     _ = f.write("one")
+    >>> try:
+    ...     with atomic_open(p) as f:
+    ...         _ = f.write("tw")
+    ...         raise OSError("disk full")
+    ... except OSError:
+    ...     pass
+    >>> open(p).read(), sorted(os.listdir(os.path.dirname(p)))
+    ('one', ['a.txt'])
+    """
+    if mode not in ("w", "wb"):
+        raise ValueError(f"atomic_open writes whole files: mode 'w' or 'wb', got {mode!r}")
+    target = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    try:
+        with (os.fdopen(fd, "wb") if mode == "wb" else
+              os.fdopen(fd, "w", encoding=encoding, newline=newline)) as f:
+            yield f
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, target)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+    _fsync_dir(target.parent)
+
+
+def atomic_write(path: PathLike, data: str | bytes) -> None:
+    """Write ``data`` (text as UTF-8, or bytes) to ``path`` atomically (see :func:`atomic_open`).
+
+    >>> import tempfile, os
+    >>> p = os.path.join(tempfile.mkdtemp(), "b.json"); atomic_write(p, "{}\\n"); open(p).read()
+    '{}\\n'
+    """
+    with atomic_open(path, "wb") as f:
+        f.write(data.encode("utf-8") if isinstance(data, str) else data)
+
+
+@contextlib.contextmanager
+def atomic_folder(path: PathLike) -> Iterator[Path]:
+    """Yield an empty folder beside ``path`` to fill; on a clean exit it takes ``path``'s place.
+
+    The previous ``path`` (if any) stays whole until the new folder is complete; then the two are swapped
+    (``.NAME.old-…`` for a moment) and the old one is removed. On an exception the half-written folder is
+    removed and ``path`` is untouched. A kill between the two renames of the swap leaves the previous
+    folder whole as ``.NAME.old-…`` beside ``path``.
+
+    >>> import tempfile, os
+    >>> root = tempfile.mkdtemp(); p = os.path.join(root, "policy")
+    >>> with atomic_folder(p) as d:
+    ...     atomic_write(d / "x", "1")
+    >>> try:
+    ...     with atomic_folder(p) as d:
+    ...         atomic_write(d / "x", "2")
+    ...         raise OSError("disk full")
+    ... except OSError:
+    ...     pass
+    >>> open(os.path.join(p, "x")).read(), os.listdir(root)
+    ('1', ['policy'])
+    """
+    target = Path(path)
+    if target.exists() and not target.is_dir():
+        raise ValueError(f"{target}: exists and is not a folder")
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tag = uuid.uuid4().hex[:8]
+    tmp = target.parent / f".{target.name}.tmp-{tag}"
+    tmp.mkdir()
+    try:
+        yield tmp
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    _fsync_dir(tmp)
+    old = target.parent / f".{target.name}.old-{tag}"
+    had_old = target.exists()
+    if had_old:
+        os.replace(target, old)
+    try:
+        os.replace(tmp, target)
+    except BaseException:
+        if had_old:
+            os.replace(old, target)
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    _fsync_dir(target.parent)
+    if had_old:
+        shutil.rmtree(old, ignore_errors=True)
+
+
+def check_writable(path: PathLike, *, kind: Literal["file", "folder"], what: str) -> None:
+    """Refuse, with a one-line ``ValueError`` naming ``what`` (an option such as ``--out``), an output
+    location that cannot be written: a folder where a file is wanted or the reverse, a device
+    (``/dev/null``), or a place where no file can be created (read-only mount, no permission).
+
+    Tries it by creating (and removing) a probe file in the nearest existing folder; creates nothing else.
+
+    >>> check_writable("/dev/null", kind="folder", what="--out")
+    Traceback (most recent call last):
+    ...
+    ValueError: --out /dev/null: exists and is not a folder
+    """
+    p = Path(path)
+    if p.exists() or p.is_symlink():
+        if kind == "folder" and not p.is_dir():
+            raise ValueError(f"{what} {p}: exists and is not a folder")
+        if kind == "file" and not p.is_file():
+            raise ValueError(f"{what} {p}: exists and is not a regular file")
+    probe_dir = p if kind == "folder" else p.parent
+    while not probe_dir.exists():
+        if probe_dir.is_symlink() or probe_dir.parent == probe_dir:
+            raise ValueError(f"{what} {p}: cannot be created (no existing parent folder)")
+        probe_dir = probe_dir.parent
+    if not probe_dir.is_dir():
+        raise ValueError(f"{what} {p}: cannot be created ({probe_dir} is not a folder)")
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".aopi-write-probe-", dir=probe_dir)
+    except OSError as err:
+        reason = {errno.EROFS: "read-only file system", errno.EACCES: "permission denied",
+                  errno.EPERM: "permission denied", errno.ENOSPC: "no space left"}.get(err.errno, err.strerror)
+        raise ValueError(f"{what} {p}: not writable ({probe_dir}: {reason})") from None
+    os.close(fd)
+    os.unlink(probe)
+    if kind == "file" and p.exists() and not os.access(p, os.W_OK):
+        raise ValueError(f"{what} {p}: not writable (permission denied)")
+
+
+def read_json(path: PathLike, *, expect: type | tuple[type, ...] | None = None, what: str = "") -> Any:
+    """Parse the JSON file ``path``; any failure is one ``ValueError`` line naming the file (and the line).
+
+    expect: the type(s) the top-level value must have; what: a few words for the message ("manifest").
+    ``NaN`` / ``Infinity`` (which Python's json accepts) and numbers that overflow a float are refused:
+    none of our files holds them.
+
+    >>> import tempfile, os
+    >>> p = os.path.join(tempfile.mkdtemp(), "c.json"); atomic_write(p, '{"a": 1,\\n "b": }')
+    >>> read_json(p)  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    ...
+    ValueError: ...c.json:2: not valid JSON (Expecting value, column 7)
+    """
+    p = Path(path)
+    label = f"{p} ({what})" if what else str(p)
+    try:
+        raw = p.read_bytes()
+    except FileNotFoundError:
+        raise ValueError(f"{label}: missing") from None
+    except OSError as err:
+        raise ValueError(f"{label}: unreadable ({err.strerror or type(err).__name__})") from None
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as err:
+        raise ValueError(f"{label}: not UTF-8 text (byte {err.start})") from None
+
+    def no_constant(name: str) -> Any:
+        raise ValueError(f"{name} is not allowed")
+
+    def finite(literal: str) -> float:
+        x = float(literal)
+        if not math.isfinite(x):
+            raise ValueError(f"number {literal[:20]} overflows a float")
+        return x
+
+    try:
+        value = json.loads(text, parse_constant=no_constant, parse_float=finite)
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{p}:{err.lineno}: not valid JSON ({err.msg}, column {err.colno})") from None
+    except (ValueError, RecursionError) as err:
+        raise ValueError(f"{label}: not valid JSON ({str(err).splitlines()[0] if str(err) else 'too deep'})") from None
+    if expect is not None and not isinstance(value, expect):
+        names = " or ".join(t.__name__ for t in (expect if isinstance(expect, tuple) else (expect,)))
+        raise ValueError(f"{label}: expected a JSON {_json_name(names)}, got {_json_name(type(value).__name__)}")
+    return value
+
+
+def _json_name(py: str) -> str:
+    return {"dict": "object", "list": "array", "str": "string", "NoneType": "null"}.get(py, py)
+
+
+def sha256_file(path: PathLike) -> str:
+    """Hex sha256 of a file's bytes (read in 1 MiB blocks)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+class FolderLock:
+    """An exclusive advisory lock on ``folder/LOCK`` for as long as it is held (a context manager).
+
+    A second holder — another process, or another ``FolderLock`` in this one — is refused with a
+    one-line ``ValueError`` naming the folder and the holder's pid. The kernel drops the lock when its
+    process ends, however it ends, so a killed run never blocks the next one. (On a system without
+    ``fcntl`` the lock is a no-op.)
+
+    >>> import tempfile
+    >>> d = tempfile.mkdtemp()
+    >>> with FolderLock(d, what="--checkpoint"):
+    ...     FolderLock(d, what="--checkpoint").acquire()  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    ...
+    ValueError: --checkpoint ...: in use by another run (pid ...); wait for it to finish or use another folder
+    """
+
+    NAME = "LOCK"
+
+    def __init__(self, folder: PathLike, *, what: str = "folder") -> None:
+        self.folder = Path(folder)
+        self.what = what
+        self._fd: int | None = None
+
+    def acquire(self) -> FolderLock:
+        try:
+            import fcntl
+        except ImportError:  # pragma: no cover - Windows
+            return self
+        self.folder.mkdir(parents=True, exist_ok=True)
+        fd = os.open(self.folder / self.NAME, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            try:
+                holder = os.read(fd, 32).decode("ascii", "replace").strip() or "?"
+            except OSError:
+                holder = "?"
+            os.close(fd)
+            raise ValueError(f"{self.what} {self.folder}: in use by another run (pid {holder}); wait for it "
+                             "to finish or use another folder") from None
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{os.getpid()}\n".encode())
+        self._fd = fd
+        return self
+
+    def release(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)  # closing drops the flock
+            self._fd = None
+
+    def __enter__(self) -> FolderLock:
+        return self.acquire()
+
+    def __exit__(self, *exc: object) -> None:
+        self.release()
