@@ -15,7 +15,11 @@ config, no pickled objects::
 
 A checkpoint is written into ``DIR/tmp-round-…``, renamed to ``DIR/round-…``, and only then does ``LATEST``
 name it (``os.replace``); older folders are removed afterwards. A kill at any moment therefore leaves
-``LATEST`` naming a complete checkpoint, or no ``LATEST`` at all (nothing to resume: a fresh start).
+``LATEST`` naming a complete checkpoint, or no ``LATEST`` at all (nothing to resume: a fresh start). A
+resume whose ``LATEST`` is missing (deleted by hand) or names no folder takes the latest complete
+``round-…`` folder (every file matching its sha256), with a warning; when there are round folders but none
+is complete it refuses, and deletes nothing. A run holds ``DIR/LOCK`` (an ``flock``, dropped by the kernel
+when the process dies) while it works, so a second concurrent run on ``DIR`` is refused.
 
 A teacher is checkpointable when it has ``rng_state() -> dict`` and ``set_rng_state(dict)`` (the scripted,
 recorded and combined teachers do). An advice log the teacher appends to is cut back, on resume, to its
@@ -27,7 +31,9 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 import shutil
+import warnings
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -35,6 +41,8 @@ from typing import TYPE_CHECKING, Any
 import torch
 
 from .dataset import Dataset
+from .io import FolderLock, atomic_write, read_json, sha256_file
+from .policy_io import load_state_file
 
 if TYPE_CHECKING:
     from .trainer import Trainer
@@ -46,6 +54,7 @@ FORMAT_VERSION = 1
 _LATEST = "LATEST"
 _MANIFEST = "checkpoint.json"
 _FILES = ("regressor.pt", "state.pt")
+_ROUND = re.compile(r"round-\d{6}")
 
 
 @dataclass
@@ -88,14 +97,6 @@ class RunState:
         return {f.name: getattr(self, f.name) for f in fields(self)}
 
 
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with path.open("rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def _goal_digest(trainer: Trainer) -> str:
     h = hashlib.sha256()
     for t in (trainer.goal_sets.demo, trainer.goal_sets.practice, trainer.goal_sets.test):
@@ -124,19 +125,62 @@ def _advice_log(teacher: Any) -> Path | None:
     return None if path is None else Path(path)
 
 
+def _complete(folder: Path) -> dict[str, Any] | None:
+    """The manifest of a complete checkpoint folder (manifest readable, every file there and matching its
+    sha256), else None."""
+    try:
+        manifest = read_json(folder / _MANIFEST, expect=dict)
+    except ValueError:
+        return None
+    if manifest.get("format") != FORMAT_NAME or manifest.get("version") != FORMAT_VERSION:
+        return None
+    if type(manifest.get("round")) is not int or not isinstance(manifest.get("files"), dict):
+        return None
+    if not (folder / "dataset" / "manifest.json").is_file():
+        return None
+    for f in _FILES:
+        if not (folder / f).is_file() or sha256_file(folder / f) != manifest["files"].get(f):
+            return None
+    return manifest
+
+
+def _round_folders(d: Path) -> list[Path]:
+    """``round-NNNNNN`` folders in ``d``, latest first."""
+    try:
+        found = [p for p in d.iterdir() if _ROUND.fullmatch(p.name) and p.is_dir()]
+    except OSError:
+        return []
+    return sorted(found, key=lambda p: p.name, reverse=True)
+
+
+def _pointed(d: Path) -> Path | None:
+    """The folder ``LATEST`` names (None: no LATEST, or it does not name a folder that exists)."""
+    try:
+        name = (d / _LATEST).read_text(encoding="ascii").strip()
+    except (OSError, UnicodeDecodeError):
+        return None
+    return d / name if _ROUND.fullmatch(name) and (d / name).is_dir() else None
+
+
 def latest_round(checkpoint_dir: str | os.PathLike[str]) -> int | None:
-    """The round of the latest checkpoint in ``checkpoint_dir`` (None: none there); reads only the manifest.
+    """The round of the checkpoint a resume would start from (None: none there); reads only the manifest
+    (and, without ``LATEST``, checks the round folders' files as :meth:`Checkpointer.restore` does).
 
     >>> latest_round("/nonexistent") is None
     True
     """
     d = Path(checkpoint_dir)
-    if not (d / _LATEST).is_file():
-        return None
-    try:
-        return int(json.loads((d / (d / _LATEST).read_text().strip() / _MANIFEST).read_text())["round"])
-    except (OSError, ValueError, KeyError, TypeError):
-        return None
+    pointed = _pointed(d)
+    if pointed is not None:
+        try:
+            return int(read_json(pointed / _MANIFEST, expect=dict)["round"])
+        except (ValueError, KeyError, TypeError):
+            return None
+    for folder in _round_folders(d):
+        manifest = _complete(folder)
+        if manifest is not None:
+            return int(manifest["round"])
+    return None
 
 
 class Checkpointer:
@@ -158,6 +202,10 @@ class Checkpointer:
         self.dir = Path(checkpoint_dir)
         self.every = int(every)
         self.trainer = trainer
+
+    def lock(self) -> FolderLock:
+        """The lock on ``checkpoint_dir`` a run holds while it works (``with ckpt.lock(): ...``)."""
+        return FolderLock(self.dir, what="checkpoint folder")
 
     def due(self, round_: int, last: int) -> bool:
         """Whether round ``round_`` (0 = demonstrations) of ``last`` ends with a checkpoint."""
@@ -181,18 +229,16 @@ class Checkpointer:
             "format": FORMAT_NAME, "version": FORMAT_VERSION, "round": state.round,
             "config": tr.config.to_dict(), "setup": _setup(tr), "capacity": tr.dataset.capacity,
             "advice_log": None if log is None else {"path": str(log), "bytes": log.stat().st_size},
-            "files": {f: _sha256(tmp / f) for f in _FILES},
+            "files": {f: sha256_file(tmp / f) for f in _FILES},
         }
-        (tmp / _MANIFEST).write_text(json.dumps(manifest, indent=1) + "\n")
+        atomic_write(tmp / _MANIFEST, json.dumps(manifest, indent=1) + "\n")
         final = self.dir / name
-        if final.exists():  # a checkpoint of this round from an earlier session, not the one LATEST names
-            shutil.rmtree(final)
+        if final.exists():  # a checkpoint of this round from an earlier session: set aside, removed below
+            os.replace(final, self.dir / f"old-{name}")
         os.replace(tmp, final)
-        pointer = self.dir / (_LATEST + ".tmp")
-        pointer.write_text(name + "\n")
-        os.replace(pointer, self.dir / _LATEST)  # the switch: atomic
+        atomic_write(self.dir / _LATEST, name + "\n")  # the switch: atomic
         for old in self.dir.iterdir():  # earlier checkpoints and leftovers of killed writes
-            if old.is_dir() and old.name != name and old.name.startswith(("round-", "tmp-round-")):
+            if old.is_dir() and old.name != name and old.name.startswith(("round-", "tmp-round-", "old-round-")):
                 shutil.rmtree(old, ignore_errors=True)
         return final
 
@@ -202,22 +248,25 @@ class Checkpointer:
         and return its loop state; None when there is none. A checkpoint of another config or setup, and a
         partial or corrupt one, are refused with a one-line ``ValueError``."""
         tr = self.trainer
-        if not (self.dir / _LATEST).is_file():
-            return None
-        pointed = (self.dir / _LATEST).read_text().strip()
-        d = self.dir / pointed
+        d = _pointed(self.dir)
+        if d is None:
+            d = self._recover()
+            if d is None:
+                return None
 
         def refuse(problem: str) -> ValueError:
             return ValueError(f"cannot resume from {d}: {problem}; delete {self.dir} to start over")
 
-        if not pointed.startswith("round-") or not (d / _MANIFEST).is_file():
+        if not (d / _MANIFEST).is_file():
             raise refuse(f"partial or corrupt checkpoint (no {_MANIFEST})")
         try:
-            manifest = json.loads((d / _MANIFEST).read_text())
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
-            raise refuse(f"corrupt {_MANIFEST} ({type(err).__name__})") from None
+            manifest = read_json(d / _MANIFEST)
+        except ValueError as err:
+            raise refuse(f"corrupt {_MANIFEST} ({str(err).split(': ', 1)[-1]})") from None
         if not isinstance(manifest, dict) or manifest.get("format") != FORMAT_NAME:
             raise refuse(f"not an {FORMAT_NAME} checkpoint")
+        if type(manifest.get("round")) is not int or type(manifest.get("capacity")) is not int:
+            raise refuse(f"corrupt {_MANIFEST} (round / capacity not integers)")
         if manifest.get("version") != FORMAT_VERSION:
             raise refuse(f"format version {manifest.get('version')!r}, this aopi-torch reads {FORMAT_VERSION}")
         ours = tr.config.to_dict()
@@ -229,19 +278,23 @@ class Checkpointer:
         for f in _FILES:
             if not (d / f).is_file():
                 raise refuse(f"partial checkpoint ({f} is missing)")
-            if _sha256(d / f) != manifest.get("files", {}).get(f):
+            if sha256_file(d / f) != manifest.get("files", {}).get(f):
                 raise refuse(f"corrupt checkpoint ({f} fails its sha256 check)")
         try:
             dataset = Dataset.load(d / "dataset")
         except ValueError as err:
             raise refuse(f"corrupt checkpoint dataset ({str(err).split(': ', 1)[-1]})") from None
         # the capacity the run had (capacity decides when D next doubles), so D is the same in every way
+        if not dataset.max_length <= manifest["capacity"] <= max(4 * dataset.max_length, 1 << 20):
+            raise refuse(f"corrupt {_MANIFEST} (capacity {manifest['capacity']} for {dataset.max_length} rows)")
         exact = Dataset(dataset.num_experiments, capacity=int(manifest["capacity"]), obs_dim=dataset.obs_dim,
                         act_dim=dataset.act_dim)
         exact.data[:, : dataset.max_length] = dataset.data[:, : dataset.max_length]
         exact.length = dataset.length
         dataset = exact
-        state = torch.load(d / "state.pt", weights_only=True)
+        state = load_state_file(d / "state.pt")
+        if not (isinstance(state, dict) and isinstance(state.get("run"), dict) and "teacher_rng" in state):
+            raise refuse("corrupt checkpoint (state.pt does not hold the loop state)")
         tr.dataset = dataset
         tr.regressor = tr._make_regressor()
         setup, want = _setup(tr), manifest.get("setup", {})
@@ -250,8 +303,8 @@ class Checkpointer:
             raise ValueError(f"cannot resume from {d}: it was written with a different "
                              f"{', '.join(diff)}; resume with the same setup or start without resume")
         try:
-            tr.regressor.load_state_dict(torch.load(d / "regressor.pt", weights_only=True))
-        except (ValueError, KeyError, RuntimeError) as err:
+            tr.regressor.load_state_dict(load_state_file(d / "regressor.pt"))
+        except (ValueError, KeyError, RuntimeError, TypeError, IndexError) as err:
             raise refuse(f"regressor state refused ({type(err).__name__}: {err})") from None
         log = _advice_log(tr.teacher)
         if log is not None and manifest.get("advice_log") is not None:
@@ -260,5 +313,24 @@ class Checkpointer:
             if size < n:
                 raise refuse(f"advice log {log} is shorter ({size} bytes) than at the checkpoint ({n})")
             os.truncate(log, n)  # the rounds after the checkpoint are advised (and logged) again
+        try:
+            run_state = RunState(**state["run"])
+        except TypeError as err:
+            raise refuse(f"corrupt checkpoint (state.pt: {err})") from None
         tr.teacher.set_rng_state(state["teacher_rng"])
-        return RunState(**state["run"])
+        return run_state
+
+    def _recover(self) -> Path | None:
+        """Without a usable ``LATEST``: the latest complete ``round-…`` folder (a warning says so), None when
+        there is no round folder; a ``ValueError`` when there are some but none is complete (nothing is
+        deleted: the folders stay for a person to look at)."""
+        folders = _round_folders(self.dir)
+        if not folders:
+            return None
+        for folder in folders:
+            if _complete(folder) is not None:
+                warnings.warn(f"{self.dir}: {_LATEST} is missing or names no checkpoint; resuming from the latest "
+                              f"complete one, {folder.name}", stacklevel=3)
+                return folder
+        raise ValueError(f"cannot resume from {self.dir}: {_LATEST} is missing and none of its "
+                         f"{len(folders)} round folders is a complete checkpoint; delete {self.dir} to start over")

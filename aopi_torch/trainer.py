@@ -349,9 +349,23 @@ class Trainer:
         practice rounds and the last one (:mod:`aopi_torch.checkpoint`; without ``resume`` an old one is
         replaced). resume: continue from the checkpoint in ``checkpoint_dir`` when there is one (else start
         fresh); the result is bit-identical to an uninterrupted run's. A resumed run calls the callback
-        once with ``phase="resume"`` (``run`` = rounds restored) and logs only the rounds after it.
+        once with ``phase="resume"`` (``run`` = rounds restored) and logs only the rounds after it. The
+        run holds ``checkpoint_dir/LOCK`` while it works: a second run on the same folder is refused.
         """
         t_start = time.perf_counter()
+        ckpt = None
+        if checkpoint_dir is not None:
+            from .checkpoint import Checkpointer
+
+            ckpt = Checkpointer(checkpoint_dir, self, every=checkpoint_every)
+        elif resume:
+            raise ValueError("resume=True needs a checkpoint_dir")
+        if ckpt is None:
+            return self._run(None, resume=False, t_start=t_start)
+        with ckpt.lock():  # a second run on the same folder is refused while this one holds it
+            return self._run(ckpt, resume=resume, t_start=t_start)
+
+    def _run(self, ckpt: Any, *, resume: bool, t_start: float) -> TrainResult:
         cfg, E = self.config, self.E
         B = cfg.goals_per_round
         variant = self.variant
@@ -360,13 +374,6 @@ class Trainer:
         is_md = torch.tensor([v == "m_demo" for v in variant])
         R = int(self.runs.max()) if E else 0
         n_ops = len(self.operators)
-        ckpt = None
-        if checkpoint_dir is not None:
-            from .checkpoint import Checkpointer
-
-            ckpt = Checkpointer(checkpoint_dir, self, every=checkpoint_every)
-        elif resume:
-            raise ValueError("resume=True needs a checkpoint_dir")
         st = ckpt.restore() if ckpt is not None and resume else None
         resumed = st is not None
 

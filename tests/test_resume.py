@@ -135,7 +135,8 @@ def test_a_different_config_is_refused(tmp_path):
         (lambda d: os.remove(d / "checkpoint.json"), "no checkpoint.json"),
         (lambda d: (d / "checkpoint.json").write_text("{"), "corrupt checkpoint.json"),
         (lambda d: (d / "dataset" / "manifest.json").unlink(), "corrupt checkpoint dataset"),
-        (lambda d: (d.parent / "LATEST").write_text("elsewhere\n"), "partial or corrupt"),
+        (lambda d: ((d.parent / "LATEST").write_text("elsewhere\n"), os.remove(d / "state.pt")),
+         "none of its 1 round folders is a complete checkpoint"),
     ],
 )
 def test_a_corrupt_or_partial_checkpoint_is_refused(tmp_path, damage, message):
@@ -166,7 +167,7 @@ def test_a_kill_while_writing_leaves_the_previous_checkpoint(tmp_path, monkeypat
     monkeypatch.setattr(checkpoint.os, "replace", real)
     assert latest_round(tmp_path) == 1 and (tmp_path / "tmp-round-000002").is_dir()
     assert_same(Trainer(cfg, path_figures=False).run(checkpoint_dir=tmp_path, resume=True), full)
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["LATEST", "round-000003"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["LATEST", "LOCK", "round-000003"]
 
 
 def test_tensorboard_keeps_one_point_per_step_after_a_resume(tmp_path):
