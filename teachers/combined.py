@@ -40,7 +40,7 @@ class CombinedTeacher:
 
     def advise(self, rollout: TensorDict, *, run: int) -> TensorDict:
         advice = self.advisor.advise(rollout, run=run)
-        if self.log is not None and advice.batch_size[0] > 0:
+        if self.log is not None:  # also when empty: the log records the run's end
             self.log.write(rollout, advice, run=run)
         return advice
 

@@ -12,7 +12,7 @@ from tensordict import TensorDict
 from aopi_torch.f3mrp import empty_advice, make_advice
 from aopi_torch.operators import POSITIONING, Operator
 
-from .log import execution_fingerprint, read_advice_log
+from .log import execution_fingerprint, load_advice_log
 
 __all__ = ["RecordedTeacher"]
 
@@ -47,10 +47,17 @@ class RecordedTeacher:
     ) -> None:
         self.operators = tuple(operators)
         self.path = None if advice_log_path is None else Path(advice_log_path)
-        records = [] if self.path is None else list(read_advice_log(self.path))
-        self._by_run: dict[int, list[dict[str, Any]]] = {}
-        for rec in records:
-            self._by_run.setdefault(int(rec["run"]), []).append(rec)
+        self._by_run: dict[int, list[tuple[int, dict[str, Any]]]] = {}
+        self._ends: dict[int, int] = {}
+        self._version = 0
+        if self.path is not None:
+            log = load_advice_log(self.path)
+            self._version = log.version
+            if not log.records and not log.ends:
+                raise ValueError(f"{self.path}: the log holds no practice run (header only)")
+            for line, rec in zip(log.lines, log.records):
+                self._by_run.setdefault(rec["run"], []).append((line, rec))
+            self._ends = dict(log.ends)
         self._pool: TensorDict | None = None  # recordings [N, T] of a demonstration file
         if isinstance(demonstrations, (str, Path)):
             self._pool = _load_demonstrations(demonstrations)
@@ -63,6 +70,21 @@ class RecordedTeacher:
         """Practice runs that hold advice, sorted."""
         return sorted(self._by_run)
 
+    @property
+    def last_run(self) -> int | None:
+        """The last practice run the log covers (None: no log). A version 2 log records the end of every
+        advised run, so a replay that asks for a later run is told the log ended."""
+        runs = list(self._ends) or list(self._by_run)
+        return max(runs) if runs else None
+
+    def check_runs(self, practice_runs: int) -> None:
+        """Refuse (one-line ``ValueError``), before a run starts, a log with advice for practice runs
+        that a run of ``practice_runs`` runs does not have."""
+        beyond = [r for r in self.runs if r > practice_runs]
+        if beyond:
+            raise ValueError(f"{self.path}: the log holds advice for practice run {max(beyond)}, but this run has "
+                             f"{practice_runs} practice runs (pass the practice runs of the recorded run)")
+
     def rng_state(self) -> dict[str, Any]:
         """Where the replay stands (the next recorded demonstration), for an exact resume; the advice
         is looked up by run and holds no state."""
@@ -73,19 +95,30 @@ class RecordedTeacher:
         self._next_demo = int(state["next_demo"])
 
     def advise(self, rollout: TensorDict, *, run: int) -> TensorDict:
-        """The recorded advice of practice run ``run`` for this rollout ``[E, B, T]`` (``Advice [K]``)."""
+        """The recorded advice of practice run ``run`` for this rollout ``[E, B, T]`` (``Advice [K]``).
+
+        Each record is checked against the execution it names (its fingerprint) and the rollout (indices,
+        operator and parameter, segment within the trace); a run past the end of a version 2 log is
+        refused: the log ends before the run does."""
         recs = self._by_run.get(int(run), [])
+        if self._version >= 2 and int(run) not in self._ends and int(run) > max(self._ends, default=-1):
+            ended = (f"ends after practice run {max(self._ends)}" if self._ends else
+                     "holds no complete practice run")
+            raise ValueError(f"{self.path}: the log {ended}, but the run asks for advice on practice run {run} "
+                             "(the log was cut short, or this run is longer than the recorded one)")
         if not recs:
             return empty_advice()
         E, B, T = rollout.batch_size
-        for rec in recs:
-            e, b, op, p = int(rec["exp"]), int(rec["goal_idx"]), int(rec["operator"]), int(rec["param"])
-            where = f"{self.path}: run {run}, exp {e}, goal {b}"
+        for line, rec in recs:
+            e, b, op, p = rec["exp"], rec["goal_idx"], rec["operator"], rec["param"]
+            where = f"{self.path}:{line}: run {run}, exp {e}, goal {b}"
             if not (0 <= e < E and 0 <= b < B):
                 raise ValueError(f"{where}: execution not in this rollout of shape [{E}, {B}, {T}]")
             if not 0 <= op < len(self.operators):
                 raise ValueError(f"{where}: operator {op} not in the operator set of {len(self.operators)}")
             operator = self.operators[op]
+            if not 0 <= p < operator.num_params:
+                raise ValueError(f"{where}: param {p} is not a parameter choice of {operator.name!r}")
             if "operator_name" in rec and rec["operator_name"] != operator.name:
                 raise ValueError(f"{where}: operator {op} is {operator.name!r} here but "
                                  f"{rec['operator_name']!r} in the log")
@@ -96,10 +129,14 @@ class RecordedTeacher:
             if got != rec["fingerprint"]:
                 raise ValueError(f"{where}: execution fingerprint {got} does not match the log's "
                                  f"{rec['fingerprint']} — advice given on another execution is refused")
+            if rec["stop"] > T:
+                raise ValueError(f"{where}: segment [{rec['start']}, {rec['stop']}) runs past the execution's "
+                                 f"{T} steps")
+        rows = [rec for _, rec in recs]
         return make_advice(
-            exp=[r["exp"] for r in recs], goal_idx=[r["goal_idx"] for r in recs],
-            operator=[r["operator"] for r in recs], param=[r["param"] for r in recs],
-            start=[r["start"] for r in recs], stop=[r["stop"] for r in recs],
+            exp=[r["exp"] for r in rows], goal_idx=[r["goal_idx"] for r in rows],
+            operator=[r["operator"] for r in rows], param=[r["param"] for r in rows],
+            start=[r["start"] for r in rows], stop=[r["stop"] for r in rows],
         )
 
     def demonstrate(self, goals: torch.Tensor, *, noise_keys: torch.Tensor | None = None) -> TensorDict:

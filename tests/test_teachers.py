@@ -9,6 +9,7 @@ import pytest
 import torch
 from aopi_torch.envs import positioning_features
 from aopi_torch.teachers import AdviceLog, RecordedTeacher, ScriptedTeacher, Teacher
+from aopi_torch.teachers.log import record_check
 from tensordict import TensorDict
 from test_f3mrp import synthetic_rollout
 
@@ -143,8 +144,9 @@ def test_scripted_log_replayed_by_recorded_teacher_gives_identical_datasets(tmp_
         given.append(adv)
         ds_live.append(**corrections(ro, adv, run=run))
     lines = path.read_text().splitlines()
-    assert json.loads(lines[0]) == {"format": "aopi-advice-log", "version": 1}
-    assert len(lines) == 1 + sum(a.batch_size[0] for a in given)
+    assert json.loads(lines[0]) == {"format": "aopi-advice-log", "version": 2}
+    assert len(lines) == 1 + sum(a.batch_size[0] for a in given) + len(given)  # + one end per run
+    assert json.loads(lines[-1]) == {"run": 1, "end": True, "advice": given[1].batch_size[0]}
     rec = json.loads(lines[1])
     assert {"run", "exp", "goal_idx", "start", "stop", "operator", "operator_name", "param", "param_name",
             "fingerprint"} <= rec.keys()
@@ -156,7 +158,9 @@ def test_scripted_log_replayed_by_recorded_teacher_gives_identical_datasets(tmp_
     assert torch.equal(ds_live.length, ds_replay.length) and int(ds_live.length.sum()) > 0
     live, replay = ds_live.view(), ds_replay.view()
     assert all(torch.equal(live[k], replay[k]) for k in live.keys())  # noqa: SIM118
-    assert recorded.advise(rollouts[0], run=5).batch_size[0] == 0  # a run without advice
+    with pytest.raises(ValueError, match="the log ends after practice run 1, but the run asks for advice on "
+                                         "practice run 5"):
+        recorded.advise(rollouts[0], run=5)
 
 
 def test_a_tampered_log_or_another_execution_is_refused(tmp_path):
@@ -170,7 +174,8 @@ def test_a_tampered_log_or_another_execution_is_refused(tmp_path):
     lines = path.read_text().splitlines()
     rec = json.loads(lines[1])
     rec["operator_name"] = "no_translation" if rec["operator_name"] != "no_translation" else "no_turning"
-    (tmp_path / "renamed.jsonl").write_text("\n".join([lines[0], json.dumps(rec)]) + "\n")
+    end = json.dumps({"run": 0, "end": True, "advice": 1})
+    (tmp_path / "renamed.jsonl").write_text("\n".join([lines[0], json.dumps(rec), end]) + "\n")
     with pytest.raises(ValueError, match="in the log"):
         RecordedTeacher(tmp_path / "renamed.jsonl").advise(ro, run=0)
     (tmp_path / "headless.jsonl").write_text("\n".join(lines[1:]) + "\n")
@@ -178,7 +183,11 @@ def test_a_tampered_log_or_another_execution_is_refused(tmp_path):
         RecordedTeacher(tmp_path / "headless.jsonl")
     rec = json.loads(lines[1])
     rec["goal_idx"] = 5
-    (tmp_path / "elsewhere.jsonl").write_text("\n".join([lines[0], json.dumps(rec)]) + "\n")
+    (tmp_path / "edited.jsonl").write_text("\n".join([lines[0], json.dumps(rec)]) + "\n")
+    with pytest.raises(ValueError, match=r"edited.jsonl:2: the record fails its check"):
+        RecordedTeacher(tmp_path / "edited.jsonl")
+    rec["check"] = record_check(rec)  # edited and re-signed: the rollout still refuses it
+    (tmp_path / "elsewhere.jsonl").write_text("\n".join([lines[0], json.dumps(rec), end]) + "\n")
     with pytest.raises(ValueError, match="not in this rollout"):
         RecordedTeacher(tmp_path / "elsewhere.jsonl").advise(ro, run=0)
 
