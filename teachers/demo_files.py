@@ -28,10 +28,15 @@ from __future__ import annotations
 import csv
 import math
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import torch
 from aopi_torch.envs.features import positioning_features, wrap_angle
+from aopi_torch.io import atomic_open
 from tensordict import TensorDict, TensorDictBase
+
+if TYPE_CHECKING:
+    from aopi_torch.envs.segway import SegwayParams
 
 __all__ = ["COLUMNS", "FORMAT_LINE", "load_demonstrations", "save_demonstrations"]
 
@@ -75,7 +80,7 @@ def save_demonstrations(rollout: TensorDictBase, path: str | Path) -> None:
     goal = flat.get("goal")
     lengths = valid.sum(-1).tolist()
     dt = float(time_s[0, 1] - time_s[0, 0]) if time_s.shape[-1] > 1 else 1.0 / 30.0
-    with open(path, "w", newline="") as f:
+    with atomic_open(path, "w", newline="") as f:  # a failed write leaves an earlier file whole
         f.write(FORMAT_LINE + "\n")
         w = csv.writer(f)
         w.writerow(COLUMNS)
@@ -89,28 +94,93 @@ def save_demonstrations(rollout: TensorDictBase, path: str | Path) -> None:
                 w.writerow([n, _fmt(end_t), "", "", *map(_fmt, next_odom[n, length - 1].tolist()), *g])
 
 
-def load_demonstrations(path: str | Path) -> TensorDict:
+def load_demonstrations(path: str | Path, *, params: SegwayParams | None = None) -> TensorDict:
     """Read a demonstration CSV (format in the module docstring) into a rollout TensorDict ``[N, T]``.
 
-    Raises ``ValueError`` on a file that is not in this format.
+    Every row is validated: ten fields, an integer ``demo`` id (each demonstration's rows contiguous),
+    finite numbers (also in float32: ``1e39`` is refused), ``time_s`` strictly increasing within a
+    demonstration, the same goal on every row of a demonstration, commands within the robot's bounds
+    (``params``: default :class:`~aopi_torch.envs.SegwayParams`), empty commands exactly on each
+    demonstration's last row. A problem raises one ``ValueError`` line ``PATH:LINE: problem``.
+
+    >>> import tempfile, os
+    >>> p = os.path.join(tempfile.mkdtemp(), "bad.csv")
+    >>> _ = open(p, "w").write(FORMAT_LINE + "\\n" + ",".join(COLUMNS) + "\\n0,0.0,nan,0,0,0,0,1,0,0\\n")
+    >>> load_demonstrations(p)  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    ...
+    ValueError: ...bad.csv:3: v_cmd is not a finite number ('nan')
     """
-    with open(path, newline="") as f:
-        first = f.readline().rstrip("\r\n")
-        if first != FORMAT_LINE:
-            raise ValueError(f"{path}: not an aopi-torch demonstration file (first line {first!r})")
-        rows = [r for r in csv.reader(line for line in f if not line.startswith("#"))]
-    if not rows or rows[0] != COLUMNS:
+    from aopi_torch.envs.segway import SegwayParams
+
+    p = params or SegwayParams()
+    tol = 1e-6
+    v_lo, v_hi, w_hi = p.v_min_mps - tol, p.v_max_mps + tol, p.w_max_radps + tol
+    demos: dict[int, list[list[float]]] = {}
+    first_line: dict[int, int] = {}
+    last_id: int | None = None
+    try:
+        with open(path, newline="", encoding="utf-8") as f:
+            first = f.readline().rstrip("\r\n")
+            if first != FORMAT_LINE:
+                raise ValueError(f"{path}:1: not an aopi-torch demonstration file (first line {first[:60]!r})")
+            header_seen = False
+            for lineno, line in enumerate(f, start=2):
+                if line.startswith("#") or not line.strip():
+                    continue
+                fields = next(csv.reader([line]))
+                where = f"{path}:{lineno}"
+                if not header_seen:
+                    if fields != COLUMNS:
+                        raise ValueError(f"{where}: expected header {','.join(COLUMNS)}")
+                    header_seen = True
+                    continue
+                if len(fields) != len(COLUMNS):
+                    raise ValueError(f"{where}: {len(fields)} fields, expected {len(COLUMNS)}")
+                try:
+                    demo = int(fields[0])
+                except ValueError:
+                    raise ValueError(f"{where}: demo id {fields[0][:20]!r} is not an integer") from None
+                if demo < 0:
+                    raise ValueError(f"{where}: demo id {demo} is negative")
+                if demo != last_id and demo in demos:
+                    raise ValueError(f"{where}: demonstration {demo} continues after another one began "
+                                     "(rows of a demonstration must be contiguous)")
+                last_id = demo
+                vals = [_number(x, COLUMNS[k + 1], where, empty_ok=k in (1, 2)) for k, x in enumerate(fields[1:])]
+                rows = demos.setdefault(demo, [])
+                first_line.setdefault(demo, lineno)
+                if rows:
+                    prev = rows[-1]
+                    if math.isnan(prev[1]):
+                        raise ValueError(f"{where}: demonstration {demo} goes on after its final row (empty commands)")
+                    if not vals[0] > prev[0]:
+                        raise ValueError(f"{where}: time_s {vals[0]!r} does not increase (previous row {prev[0]!r})")
+                    if vals[6:9] != rows[0][6:9]:
+                        raise ValueError(f"{where}: the goal changes within demonstration {demo}")
+                v, w = vals[1], vals[2]
+                if math.isnan(v) != math.isnan(w):
+                    raise ValueError(f"{where}: v_cmd and w_cmd must be both given or both empty")
+                if not math.isnan(v) and not (v_lo <= v <= v_hi and -w_hi <= w <= w_hi):
+                    raise ValueError(f"{where}: command ({v!r}, {w!r}) outside the robot's bounds v in "
+                                     f"[{p.v_min_mps}, {p.v_max_mps}] m/s, w in [-{p.w_max_radps}, {p.w_max_radps}] rad/s")
+                rows.append(vals)
+    except UnicodeDecodeError as err:
+        raise ValueError(f"{path}: not UTF-8 text (byte {err.start})") from None
+    except OSError as err:
+        raise ValueError(f"{path}: unreadable ({err.strerror or type(err).__name__})") from None
+    except csv.Error as err:
+        raise ValueError(f"{path}: not valid CSV ({err})") from None
+    if not header_seen:
         raise ValueError(f"{path}: expected header {','.join(COLUMNS)}")
-    demos: dict[int, list[list[str]]] = {}
-    for r in rows[1:]:
-        if r:
-            demos.setdefault(int(r[0]), []).append(r)
     n = len(demos)
     if n == 0:
         raise ValueError(f"{path}: no demonstrations")
+    for demo, rs in demos.items():
+        if len(rs) < 2 or not math.isnan(rs[-1][1]):
+            raise ValueError(f"{path}:{first_line[demo]}: demonstration {demo} needs at least one command and "
+                             "must end with one row of empty commands")
     t_max = max(len(d) for d in demos.values()) - 1
-    if t_max < 1:
-        raise ValueError(f"{path}: a demonstration needs at least one command and a final row")
     # padded arrays; padding repeats the final row (action zero), as rollouts do
     odom = torch.zeros(n, t_max + 1, 3)
     action = torch.zeros(n, t_max, 2)
@@ -118,11 +188,8 @@ def load_demonstrations(path: str | Path) -> TensorDict:
     goal = torch.zeros(n, 3)
     lengths = torch.zeros(n, dtype=torch.int64)
     for i, (_, rs) in enumerate(sorted(demos.items())):
-        vals = [[float(x) if x != "" else math.nan for x in r[1:]] for r in rs]
-        arr = torch.tensor(vals, dtype=torch.float64).to(torch.float32)  # [L+1, 9]
+        arr = torch.tensor(rs, dtype=torch.float64).to(torch.float32)  # [L+1, 9]
         length = arr.shape[0] - 1
-        if length < 1 or not bool(torch.isnan(arr[-1, 1:3]).all()) or bool(torch.isnan(arr[:-1, 1:3]).any()):
-            raise ValueError(f"{path}: demonstration {rs[0][0]} must end with one row of empty commands")
         lengths[i] = length
         odom[i, : length + 1] = arr[:, 3:6]
         odom[i, length + 1 :] = arr[-1, 3:6]
@@ -131,7 +198,25 @@ def load_demonstrations(path: str | Path) -> TensorDict:
         dt = float(arr[1, 0] - arr[0, 0])
         time_s[i, length + 1 :] = arr[-1, 0] + dt * torch.arange(1, t_max - length + 1)
         goal[i] = arr[0, 6:9]
+    if not bool(torch.isfinite(time_s).all()):
+        raise ValueError(f"{path}: time_s overflows float32 when the demonstrations are padded")
     return _rollout_form(odom, action, time_s, goal, lengths)
+
+
+_F32_MAX = 3.4028234663852886e38
+
+
+def _number(text: str, name: str, where: str, *, empty_ok: bool) -> float:
+    """A CSV field as a float that is finite in float32 (``nan`` for an empty command field)."""
+    if text == "" and empty_ok:
+        return math.nan
+    try:
+        x = float(text)
+    except ValueError:
+        raise ValueError(f"{where}: {name} {text[:20]!r} is not a number") from None
+    if not math.isfinite(x) or abs(x) > _F32_MAX:
+        raise ValueError(f"{where}: {name} is not a finite number ({text[:20]!r})")
+    return x
 
 
 def _rollout_form(
