@@ -160,6 +160,12 @@ def rollout_from_state(
                     ended |= term_buf[t - 3 : n].any(0)
                     if bool(ended.all()):
                         break
+        # the executed commands are clipped (±inf to the bounds) but NaN stays NaN: one check per rollout
+        nan = torch.isnan(act_buf[:n])
+        if bool(nan.any()):
+            t_bad = int(nan.flatten(1).any(1).nonzero()[0, 0])
+            raise ValueError(f"rollout: the policy gave a NaN command at step {t_bad}; a command must be a "
+                             "number (commands beyond the bounds, ±inf included, are clipped to them)")
         bufs = (poses_buf[: n + 1], obs_buf[: n + 1], act_buf[:n], vel_buf[:n], term_buf[:n])
         return _assemble(*bufs, goals, c, batch, time_limit=n == t_max)
 

@@ -333,7 +333,8 @@ class SegwayEnv(EnvBase):
     after moving) / ``truncated`` (``max_steps`` reached) ``[*, 1]``.
 
     Goals: pass ``goal [*, 3]`` in the reset tensordict, else they are drawn from ``goal_bounds``. Partial
-    resets through ``"_reset"``. The environment owns a ``torch.Generator`` (``seed``).
+    resets through ``"_reset"``. A command beyond the action bounds (±inf included) is clipped to them; a
+    NaN one is refused with a ``ValueError`` (state untouched), never spread into the pose. The environment owns a ``torch.Generator`` (``seed``).
 
     >>> env = SegwayEnv(batch_size=[4], seed=0)
     >>> td = env.rollout(5)
@@ -430,8 +431,12 @@ class SegwayEnv(EnvBase):
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         if self._state is None:
             raise RuntimeError("SegwayEnv.step called before reset")
+        action = tensordict.get("action")
+        if bool(torch.isnan(action).any()):  # clipping keeps NaN NaN: refuse it before it reaches the state
+            raise ValueError("SegwayEnv.step: the action holds NaN; a command must be a number (commands "
+                             "beyond the bounds, ±inf included, are clipped to them)")
         noise = torch.randn((*self.batch_size, NOISE_DIM), generator=self.rng)
-        self._state, obs, term = segway_step(self._state, tensordict.get("action"), noise, self.consts)
+        self._state, obs, term = segway_step(self._state, action, noise, self.consts)
         self._steps = self._steps + 1
         out = self._outputs(self._state, obs, term, self._steps >= self.max_steps)
         out["reward"] = positioning_reward(self._state.pose, self._state.goal, self.consts).unsqueeze(-1)

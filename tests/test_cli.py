@@ -42,7 +42,7 @@ def test_seed_and_practice_run_parsing():
         (["reproduce", "--seeds", "0"], "N >= 1"),
         (["reproduce", "--seeds", "3,3"], "distinct"),
         (["reproduce", "--practice-runs", "fx=3"], "unknown variant"),
-        (["reproduce", "--test-goals", "0"], "positive integer"),
+        (["reproduce", "--test-goals", "0"], "--test-goals takes an integer in [1, 100000]"),
         (["reproduce", "--goal-bounds", "1,6,3,-3,0,1"], "lo < hi"),
         (["reproduce", "--goal-bounds", "1,2,3"], "--goal-bounds takes"),
         (["train", "--variant", "nope"], "invalid choice"),

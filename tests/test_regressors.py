@@ -220,7 +220,7 @@ def test_fit_demo_prints_the_regressors_loo_error(capsys: pytest.CaptureFixture[
 def test_fit_demo_unknown_regressor_fails_clearly(capsys: pytest.CaptureFixture[str]) -> None:
     from aopi_torch.cli import main
 
-    assert main(["fit-demo", "--regressor", "no-such", "--n", "50"]) == 1
+    assert main(["fit-demo", "--regressor", "no-such", "--n", "50"]) == 2
     err = capsys.readouterr().err
     assert "regressor 'no-such' is not registered" in err and "knn" in err
 

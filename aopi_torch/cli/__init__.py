@@ -7,6 +7,8 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
+import warnings
+from typing import Any, NoReturn
 
 __all__ = ["build_parser", "main"]
 
@@ -14,10 +16,22 @@ __all__ = ["build_parser", "main"]
 _COMMANDS = ["reproduce", "train", "evaluate", "fit_demo"]
 
 
+class _Parser(argparse.ArgumentParser):
+    """Usage errors as one line, ``aopi CMD: error: ...``, exit status 2 (argparse would print the usage
+    block first). Sub-command parsers are made of this class too."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def _one_line_warning(message: Warning | str, category: type[Warning], *args: Any, **kwargs: Any) -> str:
+    return f"aopi: warning: {message}\n"
+
+
 def build_parser() -> argparse.ArgumentParser:
     from .. import __version__
 
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="aopi",
         description="A-OPI / F3MRP: refine a demonstrated policy with corrective advice.",
     )
@@ -35,12 +49,17 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    if not getattr(args, "func", None):
-        parser.print_help()
-        return 2
-    return int(args.func(args) or 0)
+    # the library warns (a log's cut last line, a recovered checkpoint); a terminal wants one line each
+    previous, warnings.formatwarning = warnings.formatwarning, _one_line_warning
+    try:
+        parser = build_parser()
+        args = parser.parse_args(argv)
+        if not getattr(args, "func", None):
+            parser.print_help()
+            return 2
+        return int(args.func(args) or 0)
+    finally:
+        warnings.formatwarning = previous
 
 
 if __name__ == "__main__":

@@ -7,6 +7,9 @@ import json
 import sys
 from typing import Any
 
+from ._checks import check_memory, count, seed_value
+from .reproduce import MAX_GOALS
+
 __all__ = ["add_parser"]
 
 
@@ -19,12 +22,13 @@ def add_parser(subparsers: Any) -> None:
         "true pose.",
     )
     p.add_argument("run_dir", metavar="DIR", help="a folder written by `aopi train --out DIR`")
-    p.add_argument("--test-goals", type=int, default=None, metavar="N",
+    p.add_argument("--test-goals", type=count("--test-goals", hi=MAX_GOALS), default=None, metavar="N",
                    help="test-set size (default: the size used in training)")
-    p.add_argument("--test-seed", type=int, default=None, metavar="S",
+    p.add_argument("--test-seed", type=seed_value("--test-seed"), default=None, metavar="S",
                    help="draw the test set from this seed (default: each experiment's own training seed, "
                    "i.e. the same test set as in training)")
-    p.add_argument("--env-seed", type=int, default=12345, metavar="S", help="seed of the simulator's noise")
+    p.add_argument("--env-seed", type=seed_value("--env-seed"), default=12345, metavar="S",
+                   help="seed of the simulator's noise")
     p.add_argument("--json", action="store_true", help="print the results as JSON")
     p.set_defaults(func=run)
 
@@ -39,14 +43,13 @@ def run(args: argparse.Namespace) -> int:
         print(f"aopi eval: error: {msg}", file=sys.stderr)
         return 2
 
-    if args.test_goals is not None and args.test_goals < 1:
-        return fail("--test-goals must be >= 1")
     try:
         saved = load_policy(args.run_dir)
-    except (ValueError, OSError, KeyError, RuntimeError) as err:
+        cfg = saved.config
+        n = args.test_goals or cfg.num_test_goals
+        check_memory(type(cfg).from_dict({**cfg.to_dict(), "num_test_goals": n}))
+    except (ValueError, OSError) as err:
         return fail(str(err))
-    cfg = saved.config
-    n = args.test_goals or cfg.num_test_goals
     seeds = sorted({int(x["seed"]) for x in saved.experiments}) if args.test_seed is None else [args.test_seed]
     gs = make_goal_sets(seeds, num_demos=cfg.num_demos, num_practice=1, num_test=n, goal_bounds=cfg.goal_bounds)
     which = [seeds.index(int(x["seed"])) if args.test_seed is None else 0 for x in saved.experiments]

@@ -12,7 +12,12 @@ from typing import Any
 
 import torch
 
+from ._checks import count, finite_float, seed_value
+
 __all__ = ["add_parser", "run"]
+
+#: rows the generator may be asked for (the kernel fit is O(N²) per iteration)
+MAX_ROWS = 100_000
 
 _OBS_NAMES = ("dist^2", "bearing", "heading")
 _ACT_NAMES = ("v", "omega")
@@ -33,9 +38,10 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         ),
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
-    p.add_argument("--n", type=int, default=900, help="number of generated rows N")
-    p.add_argument("--seed", type=int, default=0, help="seed of the data generator")
-    p.add_argument("--noise", type=float, default=0.05, help="std of the action noise")
+    p.add_argument("--n", type=count("--n", lo=3, hi=MAX_ROWS), default=900, help="number of generated rows N")
+    p.add_argument("--seed", type=seed_value("--seed"), default=0, help="seed of the data generator")
+    p.add_argument("--noise", type=finite_float("--noise", lo=0.0, hi=1e6), default=0.05,
+                   help="std of the action noise")
     p.add_argument(
         "--regressor", default="kernel", help="registered regressor name (kernel, knn, mlp, or a plug-in)"
     )
@@ -55,13 +61,11 @@ def _fmt(values: torch.Tensor) -> str:
 
 def _err(msg: str) -> int:
     print(f"aopi fit-demo: error: {msg}", file=sys.stderr)
-    return 1
+    return 2
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run the demo; returns the exit code (0 ok, 1 when the regressor or data cannot be made)."""
-    if args.n < 3:
-        return _err(f"--n must be >= 3, got {args.n}")
+    """Run the demo; returns the exit code (0 ok, 2 when an argument is refused)."""
     try:
         from ..regressors import available, make
         from ..regressors.synthetic import positioning_like_data

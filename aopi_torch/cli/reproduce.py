@@ -3,10 +3,19 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
 from collections.abc import Callable
 from typing import Any
+
+from ._checks import MAX_SEED, angle, check_memory, count
+
+#: upper bounds of the sizes (a typo must not ask for terabytes; check_memory bounds their product)
+MAX_SEEDS = 10_000
+MAX_GOALS = 100_000
+MAX_PRACTICE_RUNS = 100_000
+MAX_STEPS = 100_000
 
 __all__ = [
     "add_experiment_args",
@@ -32,19 +41,23 @@ def parse_seeds(text: str) -> list[int]:
             seeds = [int(t) for t in text.split(",") if t.strip()]
             if not seeds:
                 raise ValueError
+            if len(seeds) > MAX_SEEDS:
+                raise argparse.ArgumentTypeError(f"--seeds lists {len(seeds)} seeds, at most {MAX_SEEDS}")
         else:
             n = int(text)
             if n < 1:
                 raise argparse.ArgumentTypeError(f"--seeds N needs N >= 1, got {n}")
+            if n > MAX_SEEDS:
+                raise argparse.ArgumentTypeError(f"--seeds N needs N <= {MAX_SEEDS}, got {text[:40]}")
             seeds = list(range(n))
     except ValueError:
         raise argparse.ArgumentTypeError(
             f"--seeds takes a count (5) or a comma-separated list (3,7,11), got {text!r}"
         ) from None
     if len(set(seeds)) != len(seeds):
-        raise argparse.ArgumentTypeError(f"--seeds must be distinct, got {text!r}")
-    if any(s < 0 for s in seeds):
-        raise argparse.ArgumentTypeError(f"--seeds must be >= 0, got {text!r}")
+        raise argparse.ArgumentTypeError(f"--seeds must be distinct, got {text[:60]!r}")
+    if any(s < 0 or s > MAX_SEED for s in seeds):
+        raise argparse.ArgumentTypeError(f"--seeds must be in [0, 2**63 - 1], got {text[:60]!r}")
     return seeds
 
 
@@ -73,17 +86,20 @@ def parse_practice_runs(text: str) -> dict[str, int]:
         raise argparse.ArgumentTypeError(
             f"--practice-runs takes N or fb=60,fb_h=59,m_demo=51, got {text!r}"
         ) from None
-    if any(v < 0 for v in out.values()):
-        raise argparse.ArgumentTypeError("--practice-runs must be >= 0")
+    if any(v < 0 or v > MAX_PRACTICE_RUNS for v in out.values()):
+        raise argparse.ArgumentTypeError(f"--practice-runs must be in [0, {MAX_PRACTICE_RUNS}], got {text[:40]!r}")
     return out
 
 
 def parse_goal_bounds(text: str) -> list[list[float]] | None:
-    """``"1,6,-3,3,-1.57,1.57"`` → ``[[1, 6], [-3, 3], [-1.57, 1.57]]`` (x, y, θ lows and highs);
-    ``"compact"`` → the smaller workspace of earlier releases; ``"default"`` → None.
+    """``"1,6,-3,3,-1.57,1.57"`` → ``[[1, 6], [-3, 3], [-1.57, 1.57]]`` (x, y, θ lows and highs; an angle
+    may be written as a multiple of pi, ``-pi/2``); ``"compact"`` → the smaller workspace of earlier
+    releases; ``"default"`` → None.
 
     >>> parse_goal_bounds("1,3.5,-1.5,1.5,-1,1")
     [[1.0, 3.5], [-1.5, 1.5], [-1.0, 1.0]]
+    >>> parse_goal_bounds("1,6,-3,3,-pi/2,pi/2")[2] == [-math.pi / 2, math.pi / 2]
+    True
     """
     text = text.strip().lower()
     if text == "default":
@@ -93,24 +109,15 @@ def parse_goal_bounds(text: str) -> list[list[float]] | None:
 
         return COMPACT_GOAL_BOUNDS.tolist()
     try:
-        v = [float(t) for t in text.split(",")]
+        v = [angle(t) for t in text.split(",")]
     except ValueError:
         v = []
     if len(v) != 6 or not (v[0] < v[1] and v[2] < v[3] and v[4] < v[5]):
         raise argparse.ArgumentTypeError(
-            f"--goal-bounds takes x_lo,x_hi,y_lo,y_hi,th_lo,th_hi (lo < hi), 'compact' or 'default', got {text!r}"
+            f"--goal-bounds takes six finite numbers x_lo,x_hi,y_lo,y_hi,th_lo,th_hi (lo < hi; angles may be "
+            f"written -pi/2), 'compact' or 'default', got {text[:80]!r}"
         )
     return [v[0:2], v[2:4], v[4:6]]
-
-
-def _positive(text: str) -> int:
-    try:
-        n = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {n}")
-    return n
 
 
 def add_experiment_args(p: argparse.ArgumentParser, *, default_seeds: str) -> None:
@@ -120,20 +127,21 @@ def add_experiment_args(p: argparse.ArgumentParser, *, default_seeds: str) -> No
     p.add_argument("--regressor", default="kernel", metavar="NAME",
                    help="policy derivation by registry name: kernel (default; eq. 1 with LOOCV-tuned Σ⁻¹), "
                    "knn, mlp, or one you registered")
-    p.add_argument("--goals-per-round", type=_positive, default=1, metavar="B",
+    p.add_argument("--goals-per-round", type=count("--goals-per-round", hi=MAX_GOALS), default=1, metavar="B",
                    help="practice goals rolled out per round (default 1, the source's protocol)")
-    p.add_argument("--test-goals", type=_positive, default=100, metavar="N",
+    p.add_argument("--test-goals", type=count("--test-goals", hi=MAX_GOALS), default=100, metavar="N",
                    help="size of the independent test set (default 100)")
-    p.add_argument("--eval-every", type=_positive, default=10, metavar="K",
+    p.add_argument("--eval-every", type=count("--eval-every", hi=MAX_PRACTICE_RUNS), default=10, metavar="K",
                    help="evaluate intermediate policies every K practice runs (default 10)")
-    p.add_argument("--demos", type=_positive, default=9, metavar="N",
+    p.add_argument("--demos", type=count("--demos", hi=MAX_GOALS), default=9, metavar="N",
                    help="demonstrations in the demonstration phase (default 9)")
     p.add_argument("--goal-bounds", type=parse_goal_bounds, default=None, metavar="X0,X1,Y0,Y1,T0,T1",
                    help="workspace the demonstrated goals are drawn in, m and rad (default 1,6,-3,3,-pi/2,pi/2; "
                    "'compact' = 1,3.5,-1.5,1.5,-pi/2,pi/2); practice and test goals lie within the demonstrated ones")
-    p.add_argument("--plateau-patience", type=_positive, default=None, metavar="P",
+    p.add_argument("--plateau-patience", type=count("--plateau-patience", hi=MAX_PRACTICE_RUNS), default=None,
+                   metavar="P",
                    help="stop an experiment once its test success has not improved for P evaluations")
-    p.add_argument("--max-steps", type=_positive, default=None, metavar="T",
+    p.add_argument("--max-steps", type=count("--max-steps", hi=MAX_STEPS), default=None, metavar="T",
                    help="episode time limit in steps (default: the environment's)")
     p.add_argument("--logdir", default="runs", metavar="DIR",
                    help="TensorBoard root: one run folder per experiment (default runs/)")
@@ -144,7 +152,8 @@ def add_experiment_args(p: argparse.ArgumentParser, *, default_seeds: str) -> No
     p.add_argument("--checkpoint", default=None, metavar="DIR",
                    help="write a checkpoint to DIR after the demonstrations and every --checkpoint-every practice "
                    "runs (atomically: a kill never leaves a broken one); without --resume an old one is replaced")
-    p.add_argument("--checkpoint-every", type=_positive, default=1, metavar="K",
+    p.add_argument("--checkpoint-every", type=count("--checkpoint-every", hi=MAX_PRACTICE_RUNS), default=1,
+                   metavar="K",
                    help="practice runs between checkpoints (default 1)")
     p.add_argument("--resume", action="store_true",
                    help="continue from the checkpoint in --checkpoint DIR (start fresh if there is none); the "
@@ -163,7 +172,10 @@ def checkpoint_kwargs(args: argparse.Namespace, command: str) -> dict[str, Any]:
 
     done = latest_round(args.checkpoint)
     if done is not None and args.resume:
-        print(f"aopi {command}: resuming from {args.checkpoint} after practice run {done}", file=sys.stderr)
+        from pathlib import Path
+
+        how = "" if (Path(args.checkpoint) / "LATEST").is_file() else " (LATEST is missing: the latest complete round)"
+        print(f"aopi {command}: resuming from {args.checkpoint} after practice run {done}{how}", file=sys.stderr)
     elif done is not None:
         print(f"aopi {command}: starting fresh; the checkpoint in {args.checkpoint} will be replaced "
               "(pass --resume to continue it)", file=sys.stderr)
@@ -177,12 +189,14 @@ def config_from_args(args: argparse.Namespace, *, variants: list[str], practice_
 
     if args.regressor not in available():
         raise ValueError(f"unknown regressor {args.regressor!r}; registered: {', '.join(sorted(available()))}")
-    return TrainConfig(
+    config = TrainConfig(
         seeds=args.seeds, variants=variants, practice_runs=practice_runs, num_demos=args.demos,
         goals_per_round=args.goals_per_round, num_test_goals=args.test_goals, eval_every=args.eval_every,
         plateau_patience=args.plateau_patience, regressor=args.regressor, teacher=teacher,
         max_steps=args.max_steps, goal_bounds=args.goal_bounds,
     )
+    check_memory(config)
+    return config
 
 
 def progress_callback(config: Any, *, quiet: bool) -> tuple[Callable[[Any], None], Callable[[], None]]:
@@ -235,6 +249,7 @@ def add_parser(subparsers: Any) -> None:
 def run(args: argparse.Namespace) -> int:
     from ..config import VARIANTS
     from ..reproduce import format_table, reproduce
+    from ._checks import check_outputs
 
     variants = [v.strip() for v in args.variants.split(",") if v.strip()]
     bad = [v for v in variants if v not in VARIANTS]
@@ -243,6 +258,8 @@ def run(args: argparse.Namespace) -> int:
         return 2
     try:
         config = config_from_args(args, variants=variants, practice_runs=args.practice_runs)
+        check_outputs([("--out", args.out, "folder"), ("--checkpoint", args.checkpoint, "folder"),
+                       ("--logdir", None if args.no_tensorboard else args.logdir, "folder")])
         ckpt = checkpoint_kwargs(args, "reproduce")
     except ValueError as err:
         print(f"aopi reproduce: error: {err}", file=sys.stderr)
@@ -256,6 +273,10 @@ def run(args: argparse.Namespace) -> int:
         )
     except ValueError as err:  # e.g. a checkpoint of another config
         print(f"aopi reproduce: error: {err}", file=sys.stderr)
+        return 2
+    except OSError as err:  # e.g. the disk filled up: the files written before are whole
+        print(f"aopi reproduce: error: writing failed ({err.strerror or err}: {err.filename}); earlier files "
+              "there are intact", file=sys.stderr)
         return 2
     finally:
         close()

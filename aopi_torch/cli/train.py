@@ -8,7 +8,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-from .reproduce import add_experiment_args, checkpoint_kwargs, config_from_args, progress_callback
+from ._checks import check_outputs, count, resolved
+from .reproduce import MAX_PRACTICE_RUNS, add_experiment_args, checkpoint_kwargs, config_from_args, progress_callback
 
 __all__ = ["add_parser"]
 
@@ -29,7 +30,8 @@ def add_parser(subparsers: Any) -> None:
     p.add_argument("--advice-log", default=None, metavar="F", help="JSONL advice log to replay (--teacher recorded)")
     p.add_argument("--record-advice", default=None, metavar="F",
                    help="append every advice given to this JSONL log (replay it with --teacher recorded)")
-    p.add_argument("--practice-runs", type=int, default=None, metavar="N",
+    p.add_argument("--practice-runs", type=count("--practice-runs", lo=0, hi=MAX_PRACTICE_RUNS), default=None,
+                   metavar="N",
                    help="practice runs (default 60 fb, 59 fb_h, 51 m_demo, 0 base)")
     add_experiment_args(p, default_seeds="0,")
     p.add_argument("--out", default="out/train", metavar="DIR", help="where the policy is saved (default out/train)")
@@ -38,8 +40,8 @@ def add_parser(subparsers: Any) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from ..logging import TensorBoardLogger
-    from ..policy_io import save_result
-    from ..reproduce import build_summary, format_table, write_summary
+    from ..policy_io import check_policy_target, save_result
+    from ..reproduce import build_summary, format_table
     from ..trainer import Trainer, experiment_names, make_teacher, mix_seeds
 
     def fail(msg: str) -> int:
@@ -52,19 +54,27 @@ def run(args: argparse.Namespace) -> int:
         return fail("--advice-log is only read by --teacher recorded")
     if args.advice_log and not Path(args.advice_log).is_file():
         return fail(f"advice log {args.advice_log} does not exist")
+    outs = {resolved(x): o for o, x in (("--out", args.out), ("--checkpoint", args.checkpoint),
+                                       ("--logdir", None if args.no_tensorboard else args.logdir)) if x}
+    if args.record_advice and resolved(args.record_advice) in outs:
+        return fail(f"--record-advice must not be the {outs[resolved(args.record_advice)]} folder")
     if args.record_advice and args.advice_log and Path(args.record_advice).resolve() == Path(args.advice_log).resolve():
         return fail("--record-advice must not be the --advice-log being replayed")
-    if args.practice_runs is not None and args.practice_runs < 0:
-        return fail("--practice-runs must be >= 0")
     if args.variant == "base" and args.practice_runs:
         return fail("base has no practice runs")
     runs = {} if args.practice_runs is None or args.variant == "base" else {args.variant: args.practice_runs}
     try:
         config = config_from_args(args, variants=[args.variant], practice_runs=runs, teacher=args.teacher)
+        check_outputs([("--out", args.out, "folder"), ("--checkpoint", args.checkpoint, "folder"),
+                       ("--logdir", None if args.no_tensorboard else args.logdir, "folder"),
+                       ("--record-advice", args.record_advice, "file")])
+        check_policy_target(args.out, what="--out")
         teacher = make_teacher(args.teacher, seed=mix_seeds(config.seeds, salt=2), advice_log=args.advice_log,
                                record_advice=args.record_advice)
+        if args.teacher == "recorded":  # advice for runs this run does not have: refused before it starts
+            teacher.advisor.check_runs(config.max_runs)
         ckpt = checkpoint_kwargs(args, "train")
-    except ValueError as err:
+    except (ValueError, OSError) as err:
         return fail(str(err))
     callback, close = progress_callback(config, quiet=args.quiet)
     names = experiment_names(config.variants, config.seeds)
@@ -75,11 +85,16 @@ def run(args: argparse.Namespace) -> int:
                              path_figures=not args.no_path_figures).run(**ckpt)
     except ValueError as err:  # e.g. a recorded log that does not match these executions, another config
         return fail(str(err))
+    except OSError as err:  # e.g. the disk filled up while a checkpoint was written: the previous one is whole
+        return fail(f"writing failed ({err.strerror or err}: {err.filename}); earlier checkpoints are intact")
     finally:
         close()
-    out = save_result(result, args.out)
     summary = build_summary(result)
-    write_summary(summary, out / "summary.json")
+    try:
+        out = save_result(result, args.out, summary=summary)
+    except (OSError, ValueError) as err:  # e.g. the disk filled up: an earlier policy in --out is intact
+        what = f"{err.strerror or err}: {err.filename}" if isinstance(err, OSError) else str(err)
+        return fail(f"saving the policy failed ({what}); an earlier policy in {args.out} is intact")
     print(format_table(summary))
     print(f"\nsaved the policy to {out}/ (evaluate it with `aopi eval {out}`) in {time.perf_counter() - t0:.1f} s")
     if args.record_advice:
