@@ -9,6 +9,7 @@ from typing import Any
 import torch
 
 from ._inputs import fit_inputs, masked_mean_std, query_inputs
+from ._state_checks import StateChecker
 from .base import FitReport, register
 
 __all__ = ["KNNRegressor"]
@@ -142,13 +143,28 @@ class KNNRegressor:
         return out
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        cfg = state["config"]
-        self.k, self.weighted = int(cfg["k"]), bool(cfg["weighted"])
-        self.chunk_size = None if cfg["chunk_size"] is None else int(cfg["chunk_size"])
-        self._state = {
-            key: (state[key].clone() if isinstance(state[key], torch.Tensor) else state[key])
-            for key in ("x", "act", "mask", "mean", "std", "batched")
-        }
+        """Restore what :meth:`state_dict` returned; keys, dtypes, shapes and finiteness are validated
+        first (a one-line ``ValueError``), so a damaged state cannot reach :meth:`predict`."""
+        c = StateChecker("KNNRegressor", state)
+        cfg = c.get("config")
+        k, weighted = c.integer("k", lo=1, source=cfg), c.flag("weighted", source=cfg)
+        chunk = c.integer("chunk_size", lo=1, source=cfg, optional=True)
+        x = c.tensor("x", float, ndim=3)
+        e, n, d = x.shape
+        act = c.tensor("act", float, ndim=3, shape=(e, n, None))
+        mask = c.tensor("mask", bool, ndim=2, shape=(e, n))
+        mean = c.tensor("mean", float, ndim=3, shape=(e, 1, d))
+        std = c.tensor("std", float, ndim=3, shape=(e, 1, d))
+        if not bool((std > 0).all()):
+            raise c.fail("std must be > 0")
+        if not bool(mask.any(1).all()):
+            raise c.fail("an experiment has no valid row")
+        batched = c.flag("batched")
+        if not batched and e != 1:
+            raise c.fail(f"an unbatched state holds {e} experiments")
+        self.k, self.weighted, self.chunk_size = k, weighted, chunk
+        self._state = {"x": x.clone(), "act": act.clone(), "mask": mask.clone(), "mean": mean.clone(),
+                       "std": std.clone(), "batched": batched}
 
     def _require_fit(self) -> dict[str, Any]:
         if self._state is None:

@@ -16,6 +16,7 @@ import torch
 
 from ..envs.threads import intra_op_threads
 from ._inputs import fit_inputs, masked_mean_std, query_inputs
+from ._state_checks import StateChecker
 from .base import FitReport, register
 
 __all__ = ["MLPRegressor"]
@@ -231,15 +232,40 @@ class MLPRegressor:
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        cfg = state["config"]
-        self.hidden, self.layers, self.epochs = int(cfg["hidden"]), int(cfg["layers"]), int(cfg["epochs"])
-        self.lr, self.weight_decay, self.holdout = (
-            float(cfg["lr"]),
-            float(cfg["weight_decay"]),
-            float(cfg["holdout"]),
-        )
-        self.seed, self.warm_start = int(cfg["seed"]), bool(cfg["warm_start"])
-        self.num_threads = None if cfg.get("num_threads") is None else int(cfg["num_threads"])
-        self._params = [p.clone() for p in state["params"]]
-        self._norm = {key: state[key].clone() for key in ("x_mean", "x_std", "y_mean", "y_std")}
-        self._batched = bool(state["batched"])
+        """Restore what :meth:`state_dict` returned; the config, every weight's shape (a chain
+        ``d -> hidden -> ... -> k``), the normalisers and finiteness are validated first (one-line
+        ``ValueError``)."""
+        c = StateChecker("MLPRegressor", state)
+        cfg = c.get("config")
+        hidden, layers = c.integer("hidden", lo=1, source=cfg), c.integer("layers", lo=0, source=cfg)
+        epochs, seed = c.integer("epochs", lo=0, source=cfg), c.integer("seed", lo=0, source=cfg)
+        lr = c.number("lr", lo=0.0, hi=1e6, source=cfg)
+        weight_decay = c.number("weight_decay", lo=0.0, hi=1e6, source=cfg)
+        holdout = c.number("holdout", lo=0.0, hi=1.0, source=cfg)
+        warm_start = c.flag("warm_start", source=cfg)
+        num_threads = c.integer("num_threads", lo=1, source=cfg, optional=True) if "num_threads" in cfg else None
+        params = c.get("params")
+        if not isinstance(params, list) or len(params) != 2 * (layers + 1):
+            raise c.fail(f"params must be a list of {2 * (layers + 1)} tensors for {layers} hidden layers")
+        w0 = c.tensor("params[0]", float, ndim=3, value=params[0])
+        e, fan_in = w0.shape[0], w0.shape[1]
+        checked = []
+        for i in range(layers + 1):
+            out = hidden if i < layers else None
+            w = c.tensor(f"params[{2 * i}]", float, ndim=3, shape=(e, fan_in, out), value=params[2 * i])
+            b = c.tensor(f"params[{2 * i + 1}]", float, ndim=3, shape=(e, 1, w.shape[2]), value=params[2 * i + 1])
+            checked += [w.clone(), b.clone()]
+            fan_in = w.shape[2]
+        d, k = w0.shape[1], fan_in
+        norm = {}
+        for key, width in (("x_mean", d), ("x_std", d), ("y_mean", k), ("y_std", k)):
+            norm[key] = c.tensor(key, float, ndim=3, shape=(e, 1, width)).clone()
+        if not bool((norm["x_std"] > 0).all() and (norm["y_std"] > 0).all()):
+            raise c.fail("x_std and y_std must be > 0")
+        batched = c.flag("batched")
+        if not batched and e != 1:
+            raise c.fail(f"an unbatched state holds {e} experiments")
+        self.hidden, self.layers, self.epochs = hidden, layers, epochs
+        self.lr, self.weight_decay, self.holdout = lr, weight_decay, holdout
+        self.seed, self.warm_start, self.num_threads = seed, warm_start, num_threads
+        self._params, self._norm, self._batched = checked, norm, batched
