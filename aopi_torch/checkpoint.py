@@ -41,7 +41,7 @@ from typing import TYPE_CHECKING, Any
 import torch
 
 from .dataset import Dataset
-from .io import FolderLock, atomic_write, read_json, sha256_file
+from .io import FolderLock, atomic_write, read_json, save_torch, sha256_file
 from .policy_io import load_state_file
 
 if TYPE_CHECKING:
@@ -222,8 +222,8 @@ class Checkpointer:
         tmp.mkdir()
         state.env_rng = {k: env.rng.get_state() for k, env in envs.items() if env is not None}
         tr.dataset.save(tmp / "dataset")
-        torch.save(tr.regressor.state_dict(), tmp / "regressor.pt")
-        torch.save({"run": state.to_dict(), "teacher_rng": tr.teacher.rng_state()}, tmp / "state.pt")
+        save_torch(tr.regressor.state_dict(), tmp / "regressor.pt")
+        save_torch({"run": state.to_dict(), "teacher_rng": tr.teacher.rng_state()}, tmp / "state.pt")
         log = _advice_log(tr.teacher)
         manifest = {
             "format": FORMAT_NAME, "version": FORMAT_VERSION, "round": state.round,

@@ -26,7 +26,7 @@ from typing import Any
 import torch
 from tensordict import TensorDict
 
-from .io import atomic_folder, atomic_write, read_json, sha256_file
+from .io import atomic_folder, atomic_write, read_json, reserve_file, sha256_file
 
 __all__ = ["Dataset", "Source"]
 
@@ -322,7 +322,14 @@ class Dataset:
         rows = self.max_length
         prefix = self.data[:, :rows].contiguous()
         with atomic_folder(path) as tmp:
-            prefix.memmap(tmp / _DATA_DIR)
+            # the memmap writes through mmap: into a sparse file on a full disk that is a SIGBUS, so the
+            # blocks are reserved first (posix_fallocate fails cleanly with ENOSPC instead)
+            (tmp / _DATA_DIR).mkdir()
+            for key in self._expected_fields(rows):
+                nbytes = prefix[key].numel() * prefix[key].element_size()
+                if nbytes:
+                    reserve_file(tmp / _DATA_DIR / f"{key}.memmap", nbytes)
+            prefix.memmap(tmp / _DATA_DIR, existsok=True)
             keys: dict[str, Any] = {}
             for key, (dtype, shape) in self._expected_fields(rows).items():
                 file = tmp / _DATA_DIR / f"{key}.memmap"

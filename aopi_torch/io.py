@@ -19,6 +19,7 @@ from __future__ import annotations
 import contextlib
 import errno
 import hashlib
+import io
 import json
 import math
 import os
@@ -29,6 +30,8 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import IO, Any, Literal
 
+import torch
+
 __all__ = [
     "FolderLock",
     "atomic_folder",
@@ -36,6 +39,8 @@ __all__ = [
     "atomic_write",
     "check_writable",
     "read_json",
+    "reserve_file",
+    "save_torch",
     "sha256_file",
 ]
 
@@ -244,6 +249,28 @@ def read_json(path: PathLike, *, expect: type | tuple[type, ...] | None = None, 
 
 def _json_name(py: str) -> str:
     return {"dict": "object", "list": "array", "str": "string", "NoneType": "null"}.get(py, py)
+
+
+def save_torch(obj: Any, path: PathLike) -> None:
+    """``torch.save(obj)`` to ``path`` atomically; serialised in memory first, so a full disk is an
+    ``OSError`` from the plain write (torch's own zip writer reports it as a ``RuntimeError``)."""
+    buf = io.BytesIO()
+    torch.save(obj, buf)
+    atomic_write(path, buf.getvalue())
+
+
+def reserve_file(path: PathLike, nbytes: int) -> None:
+    """Create ``path`` with ``nbytes`` of disk blocks allocated (zeros), so that writing it later through a
+    memory map cannot hit a full disk (a SIGBUS, not an exception); a full disk fails here, as ``OSError``."""
+    fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o644)
+    try:
+        if hasattr(os, "posix_fallocate"):
+            os.posix_fallocate(fd, 0, nbytes)
+        else:  # pragma: no cover - macOS, Windows: write the zeros
+            for start in range(0, nbytes, 1 << 20):
+                os.write(fd, bytes(min(1 << 20, nbytes - start)))
+    finally:
+        os.close(fd)
 
 
 def sha256_file(path: PathLike) -> str:

@@ -28,7 +28,7 @@ from tensordict import TensorDict
 
 from .config import TrainConfig
 from .dataset import Dataset
-from .io import atomic_folder, atomic_write, read_json, sha256_file
+from .io import atomic_folder, atomic_write, read_json, save_torch, sha256_file
 from .metrics import FinalErrors, final_errors
 
 if TYPE_CHECKING:
@@ -74,8 +74,7 @@ def save_result(result: TrainResult, out_dir: str | Path, *, summary: dict[str, 
             [{"name": f"{v}-seed{s}", "variant": v, "seed": s, "practice_runs": int(n)}
              for (v, s), n in zip(result.experiments, result.practice_runs.tolist())], indent=2) + "\n")
         result.dataset.save(tmp / "dataset")
-        with open(tmp / "regressor.pt", "wb") as f:  # inside the folder being built: atomic with it
-            torch.save(result.regressor.state_dict(), f)
+        save_torch(result.regressor.state_dict(), tmp / "regressor.pt")
         atomic_write(tmp / "regressor.json", json.dumps({"name": result.config.regressor,
                                                          "class": _class_path(result.regressor)}, indent=2) + "\n")
         files = {name: sha256_file(tmp / name) for name in _CHECKED}
