@@ -80,9 +80,10 @@ class RecordedTeacher:
     def check_runs(self, practice_runs: int) -> None:
         """Refuse (one-line ``ValueError``), before a run starts, a log with advice for practice runs
         that a run of ``practice_runs`` runs does not have."""
-        beyond = [r for r in self.runs if r > practice_runs]
-        if beyond:
-            raise ValueError(f"{self.path}: the log holds advice for practice run {max(beyond)}, but this run has "
+        last = self.last_run
+        if last is not None and last > practice_runs:
+            what = "advice for" if last in self._by_run else "the end of"
+            raise ValueError(f"{self.path}: the log holds {what} practice run {last}, but this run has "
                              f"{practice_runs} practice runs (pass the practice runs of the recorded run)")
 
     def rng_state(self) -> dict[str, Any]:

@@ -32,7 +32,7 @@ def add_parser(subparsers: Any) -> None:
                    help="append every advice given to this JSONL log (replay it with --teacher recorded)")
     p.add_argument("--practice-runs", type=count("--practice-runs", lo=0, hi=MAX_PRACTICE_RUNS), default=None,
                    metavar="N",
-                   help="practice runs (default 60 fb, 59 fb_h, 51 m_demo, 0 base)")
+                   help="practice runs (default: 60 for fb, 59 for fb_h, 51 for m_demo, 0 for base)")
     add_experiment_args(p, default_seeds="0,")
     p.add_argument("--out", default="out/train", metavar="DIR", help="where the policy is saved (default out/train)")
     p.set_defaults(func=run)
