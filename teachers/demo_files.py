@@ -98,7 +98,8 @@ def load_demonstrations(path: str | Path, *, params: SegwayParams | None = None)
     """Read a demonstration CSV (format in the module docstring) into a rollout TensorDict ``[N, T]``.
 
     Every row is validated: ten fields, an integer ``demo`` id (each demonstration's rows contiguous),
-    finite numbers (also in float32: ``1e39`` is refused), ``time_s`` strictly increasing within a
+    finite numbers (also in float32: ``1e39`` is refused; positions and angles within ±1e6, times
+    within ±1e9, so the features stay finite), ``time_s`` strictly increasing within a
     demonstration, the same goal on every row of a demonstration, commands within the robot's bounds
     (``params``: default :class:`~aopi_torch.envs.SegwayParams`), empty commands exactly on each
     demonstration's last row. A problem raises one ``ValueError`` line ``PATH:LINE: problem``.
@@ -200,10 +201,17 @@ def load_demonstrations(path: str | Path, *, params: SegwayParams | None = None)
         goal[i] = arr[0, 6:9]
     if not bool(torch.isfinite(time_s).all()):
         raise ValueError(f"{path}: time_s overflows float32 when the demonstrations are padded")
-    return _rollout_form(odom, action, time_s, goal, lengths)
+    out = _rollout_form(odom, action, time_s, goal, lengths)
+    if not all(bool(torch.isfinite(out[k]).all()) for k in ("observation", "velocity", "reward")):
+        raise ValueError(f"{path}: the recorded steps give non-finite features or speeds (times too close?)")
+    return out
 
 
 _F32_MAX = 3.4028234663852886e38
+#: largest magnitude of a field: positions [m], angles [rad] and times [s] far beyond any demonstration,
+#: small enough that squared distances and velocities stay finite in float32
+_LIMITS = {"odom_x": 1e6, "odom_y": 1e6, "goal_x": 1e6, "goal_y": 1e6, "odom_theta": 1e6, "goal_theta": 1e6,
+           "time_s": 1e9}
 
 
 def _number(text: str, name: str, where: str, *, empty_ok: bool) -> float:
@@ -216,6 +224,9 @@ def _number(text: str, name: str, where: str, *, empty_ok: bool) -> float:
         raise ValueError(f"{where}: {name} {text[:20]!r} is not a number") from None
     if not math.isfinite(x) or abs(x) > _F32_MAX:
         raise ValueError(f"{where}: {name} is not a finite number ({text[:20]!r})")
+    limit = _LIMITS.get(name)
+    if limit is not None and abs(x) > limit:  # the observation squares distances: keep them finite
+        raise ValueError(f"{where}: {name} {text[:20]} is beyond ±{limit:g} (a positioning task spans metres)")
     return x
 
 

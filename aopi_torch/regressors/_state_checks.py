@@ -15,6 +15,12 @@ import torch
 __all__ = ["StateChecker"]
 
 
+def _short(v: Any) -> str:
+    """A value for a one-line message: its repr on one line, cut to 40 characters."""
+    text = " ".join(repr(v).split())
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
 class StateChecker:
     """Validates one state dict for regressor ``who``.
 
@@ -64,17 +70,17 @@ class StateChecker:
         if v is None and optional:
             return None
         if type(v) is not int or v < lo:
-            raise self.fail(f"{key} must be an integer >= {lo}, got {v!r:.40}")
+            raise self.fail(f"{key} must be an integer >= {lo}, got {_short(v)}")
         return v
 
     def number(self, key: str, *, lo: float, hi: float, source: dict[str, Any] | None = None) -> float:
         v = self.get(key, source)
         if type(v) not in (int, float) or not lo <= v <= hi:
-            raise self.fail(f"{key} must be a number in [{lo}, {hi}], got {v!r:.40}")
+            raise self.fail(f"{key} must be a number in [{lo}, {hi}], got {_short(v)}")
         return float(v)
 
     def flag(self, key: str, source: dict[str, Any] | None = None) -> bool:
         v = self.get(key, source)
         if type(v) is not bool:
-            raise self.fail(f"{key} must be true or false, got {v!r:.40}")
+            raise self.fail(f"{key} must be true or false, got {_short(v)}")
         return v

@@ -1,0 +1,330 @@
+"""Fuzz tests of every reader of files from disk (issue 15): random bytes and mutated valid files give a
+result or the documented one-line ``ValueError`` — never another exception, never a crash.
+
+2 000 cases per reader (hypothesis, derandomised so every run tries the same cases; cheap cases, no
+deadline). A crash of the process (a segfault in a native reader) would fail the whole run.
+"""
+
+from __future__ import annotations
+
+import json
+import warnings
+from pathlib import Path
+
+import pytest
+import torch
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from aopi_torch import Dataset
+from aopi_torch.io import read_json
+from aopi_torch.policy_io import load_state_file
+from aopi_torch.regressors import make
+from aopi_torch.teachers import RecordedTeacher
+from aopi_torch.teachers.demo_files import load_demonstrations
+from aopi_torch.teachers.log import load_advice_log
+
+CASES = 2000
+FUZZ = settings(max_examples=CASES, deadline=None, derandomize=True, database=None,
+                suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large,
+                                       HealthCheck.function_scoped_fixture])
+
+
+def refused_in_one_line(fn, *args):
+    """Call ``fn``: a result, or a ``ValueError`` of one line; any other exception fails the test."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # a cut last line is read with a warning
+        try:
+            return fn(*args)
+        except ValueError as err:
+            assert "\n" not in str(err), str(err)
+            return None
+
+
+def mutate(data: bytes, draw_ops: list[tuple[int, int, int]]) -> bytes:
+    """Apply (kind, position, value) edits: flip, overwrite, delete, insert, truncate a byte string."""
+    b = bytearray(data)
+    for kind, pos, val in draw_ops:
+        if not b:
+            b.append(val & 0xFF)
+            continue
+        i = pos % len(b)
+        if kind == 0:
+            b[i] ^= 1 << (val % 8)
+        elif kind == 1:
+            b[i] = val & 0xFF
+        elif kind == 2:
+            del b[i]
+        elif kind == 3:
+            b.insert(i, val & 0xFF)
+        else:
+            del b[i:]
+    return bytes(b)
+
+
+edits = st.lists(st.tuples(st.integers(0, 4), st.integers(0, 1 << 20), st.integers(0, 255)), min_size=1, max_size=4)
+json_values = st.recursive(
+    st.none() | st.booleans() | st.integers(-(2**70), 2**70) | st.floats(allow_nan=False, allow_infinity=False, allow_subnormal=False)
+    | st.text(max_size=8),
+    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=6), inner, max_size=4),
+    max_leaves=8,
+)
+
+
+# ------------------------------------------------------------------------------------------- Dataset.load
+@pytest.fixture(scope="module")
+def saved_dataset(tmp_path_factory):
+    root = tmp_path_factory.mktemp("ds")
+    g = torch.Generator().manual_seed(0)
+    ds = Dataset.from_tensors(torch.randn(2, 6, 3, generator=g), torch.randn(2, 6, 2, generator=g),
+                              torch.tensor([6, 4]))
+    ds.save(root / "valid")
+    files = {p.relative_to(root / "valid"): p.read_bytes() for p in (root / "valid").rglob("*") if p.is_file()}
+    return root, files
+
+
+def _write_dataset(root: Path, files: dict[Path, bytes], changed: dict[Path, bytes]) -> Path:
+    """The valid Dataset folder ``root/case`` with the ``changed`` files replaced (the others are written
+    once and put back after each case, to keep a case cheap)."""
+    d = root / "case"
+    if not d.exists():
+        for rel, data in files.items():
+            (d / rel).parent.mkdir(parents=True, exist_ok=True)
+            (d / rel).write_bytes(data)
+    for rel, data in changed.items():
+        (d / rel).write_bytes(data)
+    return d
+
+
+def _restore(root: Path, files: dict[Path, bytes], changed) -> None:
+    for rel in changed:
+        (root / "case" / rel).write_bytes(files[rel])
+
+
+@FUZZ
+@given(which=st.integers(0, 100), ops=edits, verify=st.booleans())
+def test_dataset_load_of_mutated_files(saved_dataset, which, ops, verify):
+    root, files = saved_dataset
+    names = sorted(files, key=str)
+    name = names[which % len(names)]
+    changed = {name: mutate(files[name], ops)}
+    d = _write_dataset(root, files, changed)
+    got = refused_in_one_line(lambda: Dataset.load(d, verify=verify))
+    _restore(root, files, changed)
+    if got is not None and verify:
+        assert torch.equal(got.length, torch.tensor([6, 4]))
+
+
+@FUZZ
+@given(key=st.sampled_from(["format", "version", "num_experiments", "obs_dim", "act_dim", "rows", "lengths",
+                            "keys", "memmap_meta_sha256", "extra"]), value=json_values, sub=st.booleans())
+def test_dataset_load_of_a_mutated_manifest(saved_dataset, key, value, sub):
+    root, files = saved_dataset
+    manifest = json.loads(files[Path("manifest.json")])
+    if sub and key == "keys":
+        manifest["keys"]["observation"]["shape"] = value
+    elif sub and key == "lengths":
+        manifest["lengths"] = [value, 4]
+    else:
+        manifest[key] = value
+    changed = {Path("manifest.json"): json.dumps(manifest).encode()}
+    d = _write_dataset(root, files, changed)
+    refused_in_one_line(lambda: Dataset.load(d, verify=False))
+    _restore(root, files, changed)
+
+
+@FUZZ
+@given(data=st.binary(max_size=300))
+def test_dataset_load_of_random_manifest_bytes(saved_dataset, data):
+    root, files = saved_dataset
+    changed = {Path("manifest.json"): data}
+    d = _write_dataset(root, files, changed)
+    assert refused_in_one_line(Dataset.load, d) is None
+    _restore(root, files, changed)
+
+
+# ---------------------------------------------------------------------------------------- advice logs
+@pytest.fixture(scope="module")
+def saved_log(tmp_path_factory):
+    from test_f3mrp import synthetic_rollout
+    from test_teachers import advisor
+
+    from aopi_torch.teachers import AdviceLog
+
+    root = tmp_path_factory.mktemp("log")
+    rollouts = [synthetic_rollout(E=1, B=2, T=24, seed=s) for s in (1, 2, 3)]
+    teacher = advisor(log=AdviceLog(root / "valid.jsonl"))
+    for run, ro in enumerate(rollouts, start=1):
+        teacher.advise(ro, run=run)
+    return root, (root / "valid.jsonl").read_bytes(), rollouts
+
+
+def _replay_all(path: Path, rollouts) -> int:
+    teacher = RecordedTeacher(path)
+    n = 0
+    for run, ro in enumerate(rollouts, start=1):
+        n += teacher.advise(ro, run=run).batch_size[0]
+    return n
+
+
+@FUZZ
+@given(ops=edits)
+def test_advice_log_reader_of_mutated_bytes(saved_log, ops):
+    root, valid, rollouts = saved_log
+    p = root / "case.jsonl"
+    p.write_bytes(mutate(valid, ops))
+    refused_in_one_line(_replay_all, p, rollouts)
+
+
+@FUZZ
+@given(line=st.integers(0, 100), key=st.sampled_from(["run", "exp", "goal_idx", "start", "stop", "operator", "param",
+                                                      "fingerprint", "check", "end", "advice", "format", "version"]),
+       value=json_values, drop=st.booleans())
+def test_advice_log_reader_of_mutated_records(saved_log, line, key, value, drop):
+    root, valid, rollouts = saved_log
+    lines = valid.decode().splitlines()
+    i = line % len(lines)
+    rec = json.loads(lines[i])
+    if drop:
+        rec.pop(key, None)
+    else:
+        rec[key] = value
+    lines[i] = json.dumps(rec)
+    p = root / "case.jsonl"
+    p.write_text("\n".join(lines) + "\n")
+    refused_in_one_line(_replay_all, p, rollouts)
+
+
+@FUZZ
+@given(data=st.binary(max_size=400))
+def test_advice_log_reader_of_random_bytes(saved_log, data):
+    root, _, _ = saved_log
+    p = root / "case.jsonl"
+    p.write_bytes(data)
+    refused_in_one_line(load_advice_log, p)
+
+
+# ------------------------------------------------------------------------------------ demonstration CSVs
+@pytest.fixture(scope="module")
+def saved_csv(tmp_path_factory):
+    from aopi_torch.teachers import Demonstrator
+    from aopi_torch.teachers.demo_files import save_demonstrations
+
+    root = tmp_path_factory.mktemp("csv")
+    td = Demonstrator(seed=0).demonstrate(torch.tensor([[1.2, 0.1, 0.0], [1.0, -0.2, 0.2]]))
+    save_demonstrations(td[:, :20] if td.batch_size[-1] > 20 else td, root / "valid.csv")
+    return root, (root / "valid.csv").read_bytes()
+
+
+@FUZZ
+@given(ops=edits)
+def test_demonstration_csv_reader_of_mutated_bytes(saved_csv, ops):
+    root, valid = saved_csv
+    p = root / "case.csv"
+    p.write_bytes(mutate(valid, ops))
+    got = refused_in_one_line(load_demonstrations, p)
+    if got is not None:
+        assert bool(torch.isfinite(got["observation"]).all() and torch.isfinite(got["action"]).all())
+
+
+@FUZZ
+@given(row=st.integers(0, 1000), col=st.integers(0, 9),
+       value=st.sampled_from(["", "nan", "inf", "-inf", "1e39", "-1e39", "1e308", "0x10", "1_0", " 3", "3.5",
+                              "-0", "abc", '"', "1,2"]) | st.floats(allow_subnormal=False).map(repr) | st.integers().map(str))
+def test_demonstration_csv_reader_of_mutated_fields(saved_csv, row, col, value):
+    root, valid = saved_csv
+    lines = valid.decode().splitlines()
+    i = 2 + row % (len(lines) - 2)
+    fields = lines[i].split(",")
+    fields[col] = value
+    lines[i] = ",".join(fields)
+    p = root / "case.csv"
+    p.write_text("\n".join(lines) + "\n")
+    got = refused_in_one_line(load_demonstrations, p)
+    if got is not None:
+        assert bool(torch.isfinite(got["observation"]).all() and torch.isfinite(got["action"]).all())
+
+
+# -------------------------------------------------------------------------------- regressor state files
+@pytest.fixture(scope="module")
+def fitted_states():
+    g = torch.Generator().manual_seed(0)
+    obs, act = torch.randn(2, 12, 3, generator=g), torch.randn(2, 12, 2, generator=g)
+    out = {}
+    for name, kw in (("knn", {}), ("mlp", {"epochs": 2, "hidden": 4})):
+        reg = make(name, **kw)
+        reg.fit(obs, act)
+        out[name] = reg.state_dict()
+    return out
+
+
+def _mutated_state(state, path, value):
+    import copy
+
+    s = copy.deepcopy(state)
+    node = s
+    for k in path[:-1]:
+        node = node[k]
+    node[path[-1]] = value
+    return s
+
+
+def _paths(state, prefix=()):
+    for k, v in state.items():
+        if isinstance(v, dict):
+            yield from _paths(v, (*prefix, k))
+        yield (*prefix, k)
+
+
+tensor_values = st.one_of(
+    st.none(), st.booleans(), st.integers(-5, 10**6), st.floats(allow_subnormal=False), st.text(max_size=3),
+    st.builds(lambda shape, fill: torch.full(shape, fill),
+              st.lists(st.integers(0, 4), min_size=0, max_size=4).map(tuple),
+              st.floats(allow_nan=True, allow_infinity=True, width=32, allow_subnormal=False)),
+    st.builds(lambda shape: torch.ones(shape, dtype=torch.bool), st.lists(st.integers(0, 3), max_size=3).map(tuple)),
+    st.builds(lambda shape: torch.zeros(shape, dtype=torch.int64), st.lists(st.integers(0, 3), max_size=3).map(tuple)),
+    st.lists(st.builds(torch.zeros, st.integers(0, 4), st.integers(0, 4)), max_size=5),
+)
+
+
+@FUZZ
+@given(name=st.sampled_from(["knn", "mlp"]), which=st.integers(0, 100), value=tensor_values)
+def test_load_state_dict_of_mutated_states(fitted_states, name, which, value):
+    state = fitted_states[name]
+    paths = sorted(_paths(state))
+    bad = _mutated_state(state, paths[which % len(paths)], value)
+    reg = make(name)
+    if refused_in_one_line(reg.load_state_dict, bad) is None and _loaded(reg):
+        pred = refused_in_one_line(reg.predict, torch.zeros(2, 3, 3))
+        assert pred is None or bool(torch.isfinite(pred).all())
+
+
+def _loaded(reg) -> bool:
+    try:
+        reg.state_dict()
+    except RuntimeError:
+        return False
+    return True
+
+
+@FUZZ
+@given(ops=edits, name=st.sampled_from(["knn", "mlp"]))
+def test_state_file_reader_of_mutated_bytes(fitted_states, tmp_path_factory, ops, name):
+    import io as _io
+
+    buf = _io.BytesIO()
+    torch.save(fitted_states[name], buf)
+    p = tmp_path_factory.getbasetemp() / f"state-{name}.pt"
+    p.write_bytes(mutate(buf.getvalue(), ops))
+    state = refused_in_one_line(load_state_file, p)
+    if isinstance(state, dict):
+        refused_in_one_line(make(name).load_state_dict, state)
+
+
+# ------------------------------------------------------------------------------------------- read_json
+@FUZZ
+@given(data=st.binary(max_size=200) | json_values.map(lambda v: json.dumps(v).encode()))
+def test_read_json_of_anything(tmp_path_factory, data):
+    p = tmp_path_factory.getbasetemp() / "any.json"
+    p.write_bytes(data)
+    refused_in_one_line(read_json, p)
