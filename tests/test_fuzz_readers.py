@@ -328,3 +328,40 @@ def test_read_json_of_anything(tmp_path_factory, data):
     p = tmp_path_factory.getbasetemp() / "any.json"
     p.write_bytes(data)
     refused_in_one_line(read_json, p)
+
+
+# ------------------------------------------------------------------------------------- policy folders
+@pytest.fixture(scope="module")
+def saved_policy(tmp_path_factory):
+    from aopi_torch.config import TrainConfig
+    from aopi_torch.policy_io import save_result
+    from aopi_torch.trainer import Trainer
+
+    root = tmp_path_factory.mktemp("policy")
+    cfg = TrainConfig(seeds=[0], variants=["base"], num_demos=2, num_test_goals=2, regressor="knn", max_steps=60)
+    save_result(Trainer(cfg, path_figures=False).run(), root / "case")
+    files = {p.relative_to(root / "case"): p.read_bytes() for p in (root / "case").rglob("*") if p.is_file()}
+    return root, files
+
+
+@FUZZ
+@given(which=st.integers(0, 100), ops=edits, resign=st.booleans())
+def test_load_policy_of_mutated_files(saved_policy, which, ops, resign):
+    from hostile import resign as resign_manifest
+
+    from aopi_torch.policy_io import load_policy
+
+    root, files = saved_policy
+    names = sorted((n for n in files if n.name != "policy.json"), key=str)
+    name = names[which % len(names)]
+    changed = {name: mutate(files[name], ops)}
+    if resign:
+        changed[Path("policy.json")] = files[Path("policy.json")]
+    d = _write_dataset(root, files, changed)
+    if resign:
+        resign_manifest(d)
+    saved = refused_in_one_line(load_policy, d)
+    if saved is not None:
+        pred = saved.regressor.predict(torch.zeros(1, 2, 3))
+        assert bool(torch.isfinite(pred).all())
+    _restore(root, files, changed)
