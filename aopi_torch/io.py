@@ -61,6 +61,23 @@ def _fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+_UMASK = _umask()
+
+
+def _mode_for(target: Path) -> int:
+    """The mode a replaced file keeps (its old one), or a new file's under the umask (0644 typically)."""
+    try:
+        return target.stat().st_mode & 0o7777
+    except OSError:
+        return 0o666 & ~_UMASK
+
+
 @contextlib.contextmanager
 def atomic_open(path: PathLike, mode: Literal["w", "wb"] = "w", *, encoding: str = "utf-8",
                 newline: str | None = None) -> Iterator[IO[Any]]:
@@ -87,6 +104,7 @@ def atomic_open(path: PathLike, mode: Literal["w", "wb"] = "w", *, encoding: str
     target = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
     try:
+        os.chmod(tmp, _mode_for(target))  # mkstemp makes 0600; the file gets the mode open() would give it
         with (os.fdopen(fd, "wb") if mode == "wb" else
               os.fdopen(fd, "w", encoding=encoding, newline=newline)) as f:
             yield f

@@ -406,6 +406,14 @@ def test_a_damaged_advice_log_is_refused_in_one_line(trained, tmp_path, capsys, 
         assert "advice.jsonl:" in line  # the line is named
 
 
+def test_recording_a_second_session_onto_an_advice_log_is_refused(trained, tmp_path, capsys, no_computation):
+    log = _copy_log(trained, tmp_path)
+    before = log.read_bytes()
+    code, err = cli(["train", "--variant", "fb", "--record-advice", log, "--out", tmp_path / "o", *SMALL], capsys)
+    one_line_error(code, err, "--record-advice", "already holds advice")
+    assert log.read_bytes() == before
+
+
 def test_advice_for_a_run_this_run_does_not_have_is_refused_up_front(trained, tmp_path, capsys, no_computation):
     code, err = _replay(trained, _copy_log(trained, tmp_path), capsys, runs="2")
     one_line_error(code, err, "holds advice for practice run 3, but this run has 2 practice runs")
@@ -647,3 +655,13 @@ def test_dataset_save_over_an_earlier_one_failing_midway_keeps_it(tmp_path, monk
         new.save(tmp_path / "d")
     assert folder_digest(tmp_path / "d") == before and sorted(p.name for p in tmp_path.iterdir()) == ["d"]
     assert Dataset.load(tmp_path / "d").length.tolist() == [5]
+
+
+def test_an_atomic_write_gives_the_mode_a_plain_write_gives(tmp_path):
+    plain, atomic = tmp_path / "plain", tmp_path / "atomic"
+    plain.write_text("x")
+    atomic_write(atomic, "x")
+    assert atomic.stat().st_mode == plain.stat().st_mode  # not mkstemp's 0600: results stay readable
+    atomic.chmod(0o640)
+    atomic_write(atomic, "y")
+    assert atomic.stat().st_mode & 0o777 == 0o640  # a replaced file keeps its mode

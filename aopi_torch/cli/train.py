@@ -58,6 +58,10 @@ def run(args: argparse.Namespace) -> int:
                                        ("--logdir", None if args.no_tensorboard else args.logdir)) if x}
     if args.record_advice and resolved(args.record_advice) in outs:
         return fail(f"--record-advice must not be the {outs[resolved(args.record_advice)]} folder")
+    if args.record_advice and not args.resume and Path(args.record_advice).is_file() \
+            and len(Path(args.record_advice).read_bytes().split(b"\n", 2)) > 2:
+        return fail(f"--record-advice {args.record_advice} already holds advice: a fresh run would append a second "
+                    "session that cannot be replayed; choose a new file (or --resume the run that wrote it)")
     if args.record_advice and args.advice_log and Path(args.record_advice).resolve() == Path(args.advice_log).resolve():
         return fail("--record-advice must not be the --advice-log being replayed")
     if args.variant == "base" and args.practice_runs:
