@@ -16,8 +16,6 @@ regressor from ``config.regressor`` (a registry name) or from a factory the call
 from __future__ import annotations
 
 import json
-import pickle
-import zipfile
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -148,8 +146,8 @@ def load_state_file(path: Path) -> Any:
     """``torch.load(path, weights_only=True)`` with every failure turned into one ``ValueError`` line."""
     try:
         return torch.load(path, weights_only=True)
-    except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError, TypeError, KeyError, IndexError,
-            AttributeError, OSError, UnicodeDecodeError, zipfile.BadZipFile, OverflowError, MemoryError) as err:
+    except Exception as err:  # noqa: BLE001 - torch.load of a damaged file raises anything (AssertionError,
+        # struct.error, UnpicklingError, RuntimeError, ...); weights_only=True keeps it from running code
         msg = str(err).splitlines()[0][:160] if str(err) else ""
         raise ValueError(f"{path}: not a saved state_dict ({type(err).__name__}{': ' + msg if msg else ''})") from None
 

@@ -665,3 +665,18 @@ def test_an_atomic_write_gives_the_mode_a_plain_write_gives(tmp_path):
     atomic.chmod(0o640)
     atomic_write(atomic, "y")
     assert atomic.stat().st_mode & 0o777 == 0o640  # a replaced file keeps its mode
+
+
+def test_a_state_file_that_makes_torch_load_assert_is_refused_in_one_line(tmp_path):
+    # found by the fuzz test: torch.load raises AssertionError for a persistent id that is not a tuple
+    import zipfile
+
+    from aopi_torch.policy_io import load_state_file
+
+    p = tmp_path / "regressor.pt"
+    with zipfile.ZipFile(p, "w") as z:
+        z.writestr("archive/data.pkl", b"\x80\x02K\x01Q.")  # BININT1 1, BINPERSID
+        z.writestr("archive/version", b"3\n")
+        z.writestr("archive/byteorder", b"little")
+    with pytest.raises(ValueError, match=r"regressor.pt: not a saved state_dict \(AssertionError"):
+        load_state_file(p)
