@@ -251,7 +251,8 @@ def fitted_states():
     g = torch.Generator().manual_seed(0)
     obs, act = torch.randn(2, 12, 3, generator=g), torch.randn(2, 12, 2, generator=g)
     out = {}
-    for name, kw in (("knn", {}), ("mlp", {"epochs": 2, "hidden": 4})):
+    # one thread: the fitted state, so the fuzzed bytes, are the same in every run
+    for name, kw in (("knn", {}), ("mlp", {"epochs": 2, "hidden": 4, "num_threads": 1})):
         reg = make(name, **kw)
         reg.fit(obs, act)
         out[name] = reg.state_dict()
