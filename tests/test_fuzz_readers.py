@@ -366,3 +366,40 @@ def test_load_policy_of_mutated_files(saved_policy, which, ops, resign):
         pred = saved.regressor.predict(torch.zeros(1, 2, 3))
         assert bool(torch.isfinite(pred).all())
     _restore(root, files, changed)
+
+
+# ---------------------------------------------------------------------------------------- checkpoints
+@pytest.fixture(scope="module")
+def saved_checkpoint(tmp_path_factory):
+    from aopi_torch.checkpoint import Checkpointer
+    from aopi_torch.config import TrainConfig
+    from aopi_torch.trainer import Trainer
+
+    root = tmp_path_factory.mktemp("ckpt")
+    cfg = TrainConfig(seeds=[0], variants=["fb"], practice_runs={"fb": 1}, num_demos=2, num_test_goals=2,
+                      regressor="knn", max_steps=60)
+    Trainer(cfg, path_figures=False).run(checkpoint_dir=root / "case")
+    files = {p.relative_to(root / "case"): p.read_bytes() for p in (root / "case").rglob("*")
+             if p.is_file() and p.name != "LOCK"}
+    trainer = Trainer(cfg, path_figures=False)
+    return root, files, Checkpointer(root / "case", trainer)
+
+
+@FUZZ
+@given(which=st.integers(0, 100), ops=edits)
+def test_checkpoint_restore_of_mutated_files(saved_checkpoint, which, ops):
+    from aopi_torch.checkpoint import latest_round
+
+    root, files, ckpt = saved_checkpoint
+    names = sorted(files, key=str)
+    name = names[which % len(names)]
+    changed = {name: mutate(files[name], ops)}
+    d = _write_dataset(root, files, changed)
+    refused_in_one_line(latest_round, d)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # a recovered round folder is announced
+        try:
+            ckpt.restore()
+        except ValueError as err:
+            assert "\n" not in str(err)
+    _restore(root, files, changed)
