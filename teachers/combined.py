@@ -71,10 +71,13 @@ def make_teacher(
     env_params: Any = None,
     advice_log: str | None = None,
     record_advice: str | None = None,
+    demos_file: str | None = None,
 ) -> Any:
     """Build a named teacher: ``"scripted"`` (scripted demonstrator and advisor) or ``"recorded"``
     (advice replayed from the JSONL ``advice_log``, demonstrations from the scripted demonstrator).
     ``record_advice``: a JSONL path every advice given is appended to (replayable with ``"recorded"``).
+    ``demos_file``: with ``"recorded"``, demonstrations replayed from this file (``teachers.demo_files``, e.g.
+    what ``aopi teach --record-demos`` wrote) instead of the scripted demonstrator's.
 
     >>> make_teacher("recorded", seed=0)
     Traceback (most recent call last):
@@ -93,4 +96,7 @@ def make_teacher(
     log = AdviceLog(record_advice) if record_advice is not None else None
     if name == "scripted":
         return ScriptedTeacher(demonstrator=demonstrator, seed=mix_seeds([seed], salt=4), log=log)
+    if demos_file is not None:
+        recorded = RecordedTeacher(advice_log, demos_file)
+        return CombinedTeacher(recorded, recorded, log=log)
     return CombinedTeacher(RecordedTeacher(advice_log), demonstrator, log=log)

@@ -33,7 +33,8 @@ import torch
 from aopi_torch.envs.features import positioning_features, wrap_angle
 from tensordict import TensorDict, TensorDictBase
 
-__all__ = ["COLUMNS", "FORMAT_LINE", "load_demonstrations", "save_demonstrations"]
+__all__ = ["COLUMNS", "FORMAT_LINE", "append_demonstrations", "load_demonstrations", "recorded_form",
+           "save_demonstrations"]
 
 FORMAT_LINE = "# aopi-torch demonstrations v1"
 COLUMNS = [
@@ -139,7 +140,15 @@ def _rollout_form(
 ) -> TensorDict:
     n, t_max = action.shape[:2]
     g = goal.unsqueeze(1).expand(n, t_max + 1, 3)
-    obs = positioning_features(odom, g)
+    # each demonstration's observations on its own contiguous [L+1, 3] rows: vectorised float32 math may
+    # round a tensor's tail differently (1 ulp), so a batched call would make a demonstration's rows depend
+    # on the other demonstrations in the file; this way a demonstration loads to the same bits whichever
+    # file (or in-memory recording, :func:`recorded_form`) holds it
+    obs = torch.empty(n, t_max + 1, 3)
+    for i, length in enumerate(lengths.tolist()):  # one call per demonstration: I/O, not a hot path
+        own = positioning_features(odom[i, : length + 1].contiguous(), g[i, : length + 1].contiguous())
+        obs[i, : length + 1] = own
+        obs[i, length + 1 :] = own[-1]
     dt = (time_s[:, 1:] - time_s[:, :-1]).clamp_min(1e-6)
     d = odom[:, 1:] - odom[:, :-1]
     th_mid = odom[:, :-1, 2] + 0.5 * wrap_angle(d[..., 2])
@@ -180,3 +189,54 @@ def _rollout_form(
         },
         batch_size=[n, t_max],
     )
+
+
+def recorded_form(rollout: TensorDictBase) -> TensorDict:
+    """What a demonstration rollout ``[*batch, T]`` becomes once recorded: ``load_demonstrations`` of the file
+    :func:`save_demonstrations` writes for it, ``[N, T']`` (``N`` = the flattened batch). A teacher that adds
+    this form to D (the F3MRP page does) gets bit for bit the rows a replay of its recording adds.
+
+    >>> from aopi_torch.teachers import Demonstrator
+    >>> td = Demonstrator(seed=0).demonstrate(torch.tensor([[2.0, 0.0, 0.0]]))
+    >>> bool(torch.equal(recorded_form(td)["action"][0], td["action"][0]))
+    True
+    """
+    import tempfile
+
+    with tempfile.TemporaryDirectory(prefix="aopi-demo-") as tmp:
+        path = Path(tmp) / "demo.csv"
+        save_demonstrations(rollout, path)
+        return load_demonstrations(path)
+
+
+def append_demonstrations(rollout: TensorDictBase, path: str | Path) -> int:
+    """Append the demonstrations of ``rollout [*batch, T]`` to the demonstration file ``path`` (created with
+    its header when missing or empty), numbered after the ones already there; flushed and fsynced, so a
+    crash loses at most the demonstration being written. Returns the id of the first one appended.
+    """
+    import os
+    import tempfile
+
+    path = Path(path)
+    first = 0
+    if path.exists() and path.stat().st_size > 0:
+        with open(path, newline="") as f:
+            if f.readline().rstrip("\r\n") != FORMAT_LINE:
+                raise ValueError(f"{path}: not an aopi-torch demonstration file; refusing to append to it")
+            ids = [line.split(",", 1)[0] for line in f if line[:1].isdigit()]
+        first = int(ids[-1]) + 1 if ids else 0
+    with tempfile.TemporaryDirectory(prefix="aopi-demo-") as tmp:
+        part = Path(tmp) / "part.csv"
+        save_demonstrations(rollout, part)
+        lines = part.read_text().splitlines(keepends=True)
+    body = []
+    for line in lines[2:]:  # after the format line and the column header
+        demo, rest = line.split(",", 1)
+        body.append(f"{int(demo) + first},{rest}")
+    new = first == 0 and not (path.exists() and path.stat().st_size > 0)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a", newline="") as f:
+        f.write("".join(lines[:2] if new else []) + "".join(body))
+        f.flush()
+        os.fsync(f.fileno())
+    return first

@@ -11,7 +11,7 @@ import sys
 __all__ = ["build_parser", "main"]
 
 # module name (under aopi_torch.cli) for each sub-command, in --help order
-_COMMANDS = ["reproduce", "train", "evaluate", "fit_demo"]
+_COMMANDS = ["reproduce", "train", "teach", "review", "evaluate", "fit_demo"]
 
 
 def build_parser() -> argparse.ArgumentParser:

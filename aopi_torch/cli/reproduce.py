@@ -113,10 +113,12 @@ def _positive(text: str) -> int:
     return n
 
 
-def add_experiment_args(p: argparse.ArgumentParser, *, default_seeds: str) -> None:
-    """Options shared by ``reproduce`` and ``train``."""
-    p.add_argument("--seeds", type=parse_seeds, default=parse_seeds(default_seeds), metavar="N|S1,S2,...",
-                   help=f"number of seeds (0..N-1) or a comma-separated list (default {default_seeds})")
+def add_experiment_args(p: argparse.ArgumentParser, *, default_seeds: str | None) -> None:
+    """Options shared by ``reproduce``, ``train`` and ``teach`` (``default_seeds=None``: no ``--seeds``; the
+    caller adds its own seed option)."""
+    if default_seeds is not None:
+        p.add_argument("--seeds", type=parse_seeds, default=parse_seeds(default_seeds), metavar="N|S1,S2,...",
+                       help=f"number of seeds (0..N-1) or a comma-separated list (default {default_seeds})")
     p.add_argument("--regressor", default="kernel", metavar="NAME",
                    help="policy derivation by registry name: kernel (default; eq. 1 with LOOCV-tuned Σ⁻¹), "
                    "knn, mlp, or one you registered")

@@ -20,13 +20,17 @@ def add_parser(subparsers: Any) -> None:
         description="Demonstration phase, then practice runs with the chosen teacher (Algorithm 1). "
         "Saves DIR/config.json, DIR/experiments.json, DIR/dataset/ and DIR/regressor.pt (state_dict), "
         "plus DIR/summary.json. With --teacher recorded, advice is replayed from --advice-log (a JSONL log "
-        "written by --record-advice or the F3MRP page); demonstrations come from the scripted demonstrator.",
+        "written by --record-advice or the F3MRP page); demonstrations come from --demos-file (e.g. what "
+        "`aopi teach` recorded) or the scripted demonstrator.",
     )
     p.add_argument("--variant", required=True, choices=["fb", "fb_h", "m_demo", "base"],
                    help="the policy to develop (section 3.1.2)")
     p.add_argument("--teacher", default="scripted", choices=["scripted", "recorded"],
                    help="who advises (default scripted)")
     p.add_argument("--advice-log", default=None, metavar="F", help="JSONL advice log to replay (--teacher recorded)")
+    p.add_argument("--demos-file", default=None, metavar="F",
+                   help="demonstrations to replay (--teacher recorded), e.g. the --record-demos file of `aopi teach`; "
+                   "default: the scripted demonstrator")
     p.add_argument("--record-advice", default=None, metavar="F",
                    help="append every advice given to this JSONL log (replay it with --teacher recorded)")
     p.add_argument("--practice-runs", type=int, default=None, metavar="N",
@@ -52,6 +56,10 @@ def run(args: argparse.Namespace) -> int:
         return fail("--advice-log is only read by --teacher recorded")
     if args.advice_log and not Path(args.advice_log).is_file():
         return fail(f"advice log {args.advice_log} does not exist")
+    if args.demos_file and args.teacher != "recorded":
+        return fail("--demos-file is only read by --teacher recorded")
+    if args.demos_file and not Path(args.demos_file).is_file():
+        return fail(f"demonstration file {args.demos_file} does not exist")
     if args.record_advice and args.advice_log and Path(args.record_advice).resolve() == Path(args.advice_log).resolve():
         return fail("--record-advice must not be the --advice-log being replayed")
     if args.practice_runs is not None and args.practice_runs < 0:
@@ -62,7 +70,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         config = config_from_args(args, variants=[args.variant], practice_runs=runs, teacher=args.teacher)
         teacher = make_teacher(args.teacher, seed=mix_seeds(config.seeds, salt=2), advice_log=args.advice_log,
-                               record_advice=args.record_advice)
+                               record_advice=args.record_advice, demos_file=args.demos_file)
         ckpt = checkpoint_kwargs(args, "train")
     except ValueError as err:
         return fail(str(err))

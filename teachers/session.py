@@ -1,0 +1,166 @@
+"""The session record: every execution a teacher saw and the advice it gave, for ``aopi review``.
+
+A JSONL file; line 1 is the header ``{"format": "aopi-session", "version": 1}``, every further line one
+record, appended and flushed (fsynced) one by one::
+
+    {"kind": "execution", "run": 3, "exp": 0, "goal_idx": 0, "experiment": "fb-seed0", "teacher": "human",
+     "dt_s": 0.0333, "time_s": [...], "pose": [[x, y, θ], ...], "final_pose": [x, y, θ], "goal": [x, y, θ],
+     "success": true, "pos_error_m": 0.4, "heading_error_rad": 0.2,
+     "advice": [{"operator": "smooth_rotational_speed", "param": "inc", "start": 10, "stop": 40}, ...]}
+    {"kind": "demonstration", "run": 0, "index": 0, "teacher": "human", ...same path fields, no advice}
+
+``pose`` is the true ground path (one sample per control step, what a person watching the robot sees);
+``final_pose`` the pose after the last step. A crash while appending leaves at most a cut last line, which
+:func:`read_session` skips with a warning.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import warnings
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDict
+
+from aopi_torch.metrics import final_errors
+
+__all__ = ["SESSION_FORMAT", "SessionLog", "execution_record", "read_session"]
+
+SESSION_FORMAT = "aopi-session"
+SESSION_VERSION = 1
+
+
+def _r(x: float) -> float:
+    return round(float(x), 5)
+
+
+def execution_record(rollout: TensorDict, exp: int, goal_idx: int, *, final_pose: torch.Tensor) -> dict[str, Any]:
+    """The drawable part of execution ``(exp, goal_idx)`` of a rollout ``[E, B, T]``: time stamps, true path,
+    goal, final pose and the source's success test (``final_pose``: ``[E, B, 3]``)."""
+    valid = rollout["valid"][exp, goal_idx].to(torch.bool)
+    n = int(valid.sum())
+    pose = rollout["pose"][exp, goal_idx, :n]
+    goal = rollout["goal"][exp, goal_idx]
+    goal = goal[0] if goal.dim() == 2 else goal
+    time_s = rollout["time_s"][exp, goal_idx, :n]
+    act = rollout["action"][exp, goal_idx, :n]
+    fp = final_pose[exp, goal_idx]
+    err = final_errors(fp, goal)
+    dt = float(time_s[1] - time_s[0]) if n > 1 else 1.0 / 30.0
+    return {
+        "dt_s": dt,
+        "time_s": [_r(t) for t in time_s.tolist()],
+        "pose": [[_r(v) for v in p] for p in pose.tolist()],
+        "action": [[_r(v) for v in a] for a in act.tolist()],
+        "final_pose": [_r(v) for v in fp.tolist()],
+        "goal": [_r(v) for v in goal.tolist()],
+        "success": bool(err.success),
+        "pos_error_m": _r(err.pos_error_m),
+        "heading_error_rad": _r(err.heading_error_rad),
+    }
+
+
+class SessionLog:
+    """Append-only session record at ``path`` (header written when new or empty; an existing file's header
+    is checked)."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        if not self.path.exists() or self.path.stat().st_size == 0:
+            self._append({"format": SESSION_FORMAT, "version": SESSION_VERSION})
+        else:
+            _check_header(self.path)
+
+    def _append(self, record: dict[str, Any]) -> None:
+        with self.path.open("a", encoding="utf-8") as f:
+            f.write(json.dumps(record, separators=(",", ":")) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+
+    def write(self, record: dict[str, Any]) -> None:
+        """Append one record (``kind`` must be ``"execution"`` or ``"demonstration"``)."""
+        if record.get("kind") not in ("execution", "demonstration"):
+            raise ValueError(f"session record kind must be 'execution' or 'demonstration', got {record.get('kind')!r}")
+        self._append(record)
+
+    def size(self) -> int:
+        """Bytes written so far (a checkpoint keeps it; a resume cuts the file back to it)."""
+        return self.path.stat().st_size
+
+    def truncate(self, size: int) -> None:
+        """Cut the record back to ``size`` bytes (what a checkpoint saw), on resume."""
+        have = self.size()
+        if have < size:
+            raise ValueError(f"session record {self.path} is shorter ({have} bytes) than at the checkpoint ({size})")
+        os.truncate(self.path, size)
+
+
+def _check_header(path: Path) -> None:
+    with path.open(encoding="utf-8", errors="replace") as f:
+        first = f.readline()
+    try:
+        header = json.loads(first)
+    except json.JSONDecodeError:
+        raise ValueError(f"{path}: line 1 is not a JSON header") from None
+    if not isinstance(header, dict) or header.get("format") != SESSION_FORMAT:
+        raise ValueError(f"{path}: not an {SESSION_FORMAT} file")
+    if header.get("version") != SESSION_VERSION:
+        raise ValueError(f"{path}: {SESSION_FORMAT} version {header.get('version')!r}, expected {SESSION_VERSION}")
+
+
+_REQUIRED = ("kind", "run", "time_s", "pose", "final_pose", "goal")
+
+
+def read_session(path: str | Path) -> list[dict[str, Any]]:
+    """The records of a session file, validated (one-line ``ValueError`` naming the file and line); a cut
+    last line (a crash while appending) is skipped with a warning."""
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"{path}: no session record there")
+    _check_header(path)
+    with path.open(encoding="utf-8", errors="replace") as f:
+        lines = f.read().split("\n")
+    out: list[dict[str, Any]] = []
+    last = len(lines) - 1
+    for i, line in enumerate(lines[1:], start=2):
+        if not line.strip():
+            continue
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:
+            if i - 1 == last:  # no newline after it: cut by a crash while appending
+                warnings.warn(f"{path}:{i}: cut last record skipped (a crash while writing)", stacklevel=2)
+                continue
+            raise ValueError(f"{path}:{i}: not valid JSON") from None
+        if not isinstance(rec, dict) or any(k not in rec for k in _REQUIRED):
+            raise ValueError(f"{path}:{i}: a session record needs {list(_REQUIRED)}")
+        _check_path(path, i, rec)
+        out.append(rec)
+    return out
+
+
+def _check_path(path: Path, line: int, rec: dict[str, Any]) -> None:
+    def fail(what: str) -> None:
+        raise ValueError(f"{path}:{line}: {what}")
+
+    pose, ts = rec["pose"], rec["time_s"]
+    if not isinstance(pose, list) or not isinstance(ts, list) or len(pose) != len(ts) or not pose:
+        fail("pose and time_s must be lists of equal, non-zero length")
+    for p in (*pose, rec["final_pose"], rec["goal"]):
+        if (not isinstance(p, list) or len(p) != 3
+                or not all(isinstance(v, (int, float)) and v == v and abs(v) < 1e9 for v in p)):
+            fail("every pose is [x, y, θ] of finite numbers")
+    if not all(isinstance(t, (int, float)) and t == t for t in ts):
+        fail("time_s holds numbers")
+    advice: Sequence[Any] = rec.get("advice", [])
+    if not isinstance(advice, list):
+        fail("advice must be a list")
+    for a in advice:
+        if (not isinstance(a, dict) or not isinstance(a.get("start"), int) or not isinstance(a.get("stop"), int)
+                or not 0 <= a["start"] < a["stop"] <= len(pose)):
+            fail("every advice needs integer start < stop within the path")
