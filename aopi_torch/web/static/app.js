@@ -49,6 +49,7 @@ function fitView(points) {
   const m = 1.2;
   x0 -= m; x1 += m; y0 -= m; y1 += m;
   $("map").setAttribute("viewBox", `${x0} ${-y1} ${x1 - x0} ${y1 - y0}`);
+  S.view = [x0 + 0.3, x1 - 0.3, y0 + 0.3, y1 - 0.3];
   const g = $("grid");
   g.innerHTML = "";
   for (let x = Math.ceil(x0); x <= x1; x++) el("line", { x1: x, y1: y0, x2: x, y2: y1, class: x === 0 ? "axis" : "gridline" }, g);
@@ -107,6 +108,8 @@ function drawSelection() {
   const ex = S.exec;
   const seg = S.seg;
   $("segment").setAttribute("points", seg && ex ? pointsAttr(ex.pose.slice(seg[0], seg[1])) : "");
+  $("segment").setAttribute("data-start", seg ? String(seg[0]) : "");
+  $("segment").setAttribute("data-stop", seg ? String(seg[1]) : "");
   if (seg && seg[1] - seg[0] === 1 && ex) {  // one sample: a degenerate polyline is invisible; repeat the point
     const p = ex.pose[seg[0]];
     $("segment").setAttribute("points", `${p[0]},${p[1]} ${p[0] + 1e-3},${p[1]}`);
@@ -396,6 +399,8 @@ async function pollDemo() {
     S.demoN = d.since + d.samples.length;
     if (d.samples.length) {
       const p = S.demo.path;
+      const q = p[p.length - 1], v = S.view;
+      if (v && (q[0] < v[0] || q[0] > v[1] || q[1] < v[2] || q[1] > v[3])) fitView([...p, S.demo.goal, [0, 0]]);
       $("demo-path").setAttribute("points", pointsAttr((S.demo.start ? [S.demo.start] : []).concat(p)));
       poseMarker($("robot"), p[p.length - 1], 0.2, "pose");
       const last = d.samples[d.samples.length - 1];
@@ -432,6 +437,7 @@ async function poll() {
       await onPhase(st, was);
     }
   } catch (e) {
+    if (S.phase === "finished" || S.phase === "stopped") return;  // the session is over; its last word stays
     setStatus(e.status === 401 || e.status === 403 ? "this page needs the address aopi printed (with ?token=…)" : "connection lost: " + e.message);
   }
   setTimeout(poll, S.phase === "demo" ? 200 : 250);

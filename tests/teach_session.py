@@ -1,0 +1,89 @@
+"""Shared by the teacher-page tests: an ``aopi teach`` process and its JSON API."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import httpx
+
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking",
+                 "--disable-component-update", "--disable-sync"]
+#: a session small enough for the default test run: 2 demonstrations, 2 practice runs, 5 test goals
+SMALL = ["--demos", "2", "--practice-runs", "2", "--test-goals", "5", "--eval-every", "1", "--no-tensorboard",
+         "--no-path-figures", "--quiet"]
+
+
+def aopi(*args: str, cwd: Path, timeout: float = 300) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "aopi_torch.cli", *args], cwd=cwd, capture_output=True, text=True,
+                          timeout=timeout, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+
+
+class TeachProcess:
+    """``aopi teach --no-browser ARGS`` in a subprocess; waits for its address line."""
+
+    def __init__(self, *args: str, cwd: Path, timeout: float = 120) -> None:
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "aopi_torch.cli", "teach", "--no-browser", *args], cwd=cwd,
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        )
+        self.lines: list[str] = []
+        self.err: list[str] = []
+        threading.Thread(target=self._read, args=(self.proc.stdout, self.lines), daemon=True).start()
+        threading.Thread(target=self._read, args=(self.proc.stderr, self.err), daemon=True).start()
+        t0 = time.monotonic()
+        while not any(line.startswith("F3MRP teacher page: ") for line in self.lines):
+            if self.proc.poll() is not None or time.monotonic() - t0 > timeout:
+                self.kill()
+                raise RuntimeError(f"aopi teach did not print its address: {''.join(self.err)[-2000:]}")
+            time.sleep(0.05)
+        self.url = next(line for line in self.lines if line.startswith("F3MRP teacher page: ")).split(": ", 1)[1].strip()
+        self.base, self.token = self.url.split("/?token=")
+        self.client = httpx.Client(base_url=self.base, timeout=30)
+
+    @staticmethod
+    def _read(stream: Any, out: list[str]) -> None:
+        for line in stream:
+            out.append(line)
+
+    def api(self, path: str, body: Any = None, *, token: str | None = "ok", raw: bytes | None = None) -> httpx.Response:
+        headers = {} if token is None else {"X-AOPI-Token": self.token if token == "ok" else token}
+        if raw is not None:
+            return self.client.post("/api/" + path, content=raw, headers=headers)
+        if body is None:
+            return self.client.get("/api/" + path, headers=headers)
+        return self.client.post("/api/" + path, content=json.dumps(body), headers=headers)
+
+    def state(self) -> dict[str, Any]:
+        r = self.api("state")
+        r.raise_for_status()
+        return r.json()
+
+    def wait_phase(self, phase: str, timeout: float = 120) -> dict[str, Any]:
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < timeout:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"aopi teach exited ({self.proc.returncode}): {''.join(self.err)[-2000:]}")
+            st = self.state()
+            if st["phase"] == phase:
+                return st
+            time.sleep(0.05)
+        raise TimeoutError(f"phase {phase!r} not reached; last {st}")
+
+    def wait_exit(self, timeout: float = 120) -> int:
+        try:
+            return self.proc.wait(timeout)
+        finally:
+            self.client.close()
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(10)
