@@ -17,8 +17,8 @@ CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking",
                  "--disable-component-update", "--disable-sync"]
 #: a session small enough for the default test run: 2 demonstrations, 2 practice runs, 5 test goals
-SMALL = ["--demos", "2", "--practice-runs", "2", "--test-goals", "5", "--eval-every", "1", "--no-tensorboard",
-         "--no-path-figures", "--quiet"]
+BASE = ["--demos", "2", "--test-goals", "5", "--eval-every", "1", "--no-tensorboard", "--no-path-figures", "--quiet"]
+SMALL = [*BASE, "--practice-runs", "2"]
 
 
 def aopi(*args: str, cwd: Path, timeout: float = 300) -> subprocess.CompletedProcess:

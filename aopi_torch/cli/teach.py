@@ -106,14 +106,11 @@ def run(args: argparse.Namespace) -> int:
     }
     if len({f.resolve() for f in files.values()}) != len(files):
         return fail("--record-advice and --record-demos must be different files")
-    try:
-        config = config_from_args(args, variants=[args.variant], practice_runs=runs, teacher="human")
-        ckpt = checkpoint_kwargs(args, "teach")
-    except ValueError as err:
-        return fail(str(err))
     from ..checkpoint import latest_round
 
-    resuming = bool(ckpt) and args.resume and latest_round(args.checkpoint) is not None
+    if args.resume and args.checkpoint is None:
+        return fail("--resume needs --checkpoint DIR")
+    resuming = args.resume and latest_round(args.checkpoint) is not None
     for what, f in files.items():
         if f.is_dir():
             return fail(f"{what} {f} is a folder")
@@ -123,6 +120,11 @@ def run(args: argparse.Namespace) -> int:
                 continue
             return fail(f"{what} {f} exists: pass --checkpoint DIR --resume to continue that session, or choose "
                         "another --out")
+    try:
+        config = config_from_args(args, variants=[args.variant], practice_runs=runs, teacher="human")
+        ckpt = checkpoint_kwargs(args, "teach")
+    except ValueError as err:
+        return fail(str(err))
     try:
         out.mkdir(parents=True, exist_ok=True)
         for f in files.values():
