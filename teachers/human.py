@@ -70,10 +70,11 @@ def parse_advice_items(
 
     >>> parse_advice_items([{"operator": "stop_all_motion", "start": 3, "stop": 9}], trace_length=10)
     [(8, 0, 3, 9)]
-    >>> parse_advice_items([{"operator": "turn_tightness", "param": "more", "start": 5, "stop": 5}], trace_length=10)
-    Traceback (most recent call last):
-    ...
-    aopi_torch.teachers.human.Refused: advice 0: the segment needs 0 <= start < stop <= 10, got start 5, stop 5
+    >>> try:
+    ...     parse_advice_items([{"operator": "turn_tightness", "param": "more", "start": 5, "stop": 5}], trace_length=10)
+    ... except Refused as err:
+    ...     print(err.status, err)
+    400 advice 0: the segment needs 0 <= start < stop <= 10, got start 5, stop 5
     """
     if not isinstance(items, list):
         raise Refused(400, "advice must be a list (empty for no advice)")
