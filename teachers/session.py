@@ -28,7 +28,7 @@ from tensordict import TensorDict
 
 from aopi_torch.metrics import final_errors
 
-__all__ = ["SESSION_FORMAT", "SessionLog", "execution_record", "read_session"]
+__all__ = ["SESSION_FORMAT", "RecordingTeacher", "SessionLog", "execution_record", "read_session"]
 
 SESSION_FORMAT = "aopi-session"
 SESSION_VERSION = 1
@@ -164,3 +164,74 @@ def _check_path(path: Path, line: int, rec: dict[str, Any]) -> None:
         if (not isinstance(a, dict) or not isinstance(a.get("start"), int) or not isinstance(a.get("stop"), int)
                 or not 0 <= a["start"] < a["stop"] <= len(pose)):
             fail("every advice needs integer start < stop within the path")
+
+
+class RecordingTeacher:
+    """Any teacher, with every execution it advises (and every demonstration it gives) written to a
+    :class:`SessionLog`, so ``aopi review`` can show a scripted or replayed run as it shows a person's.
+
+    teacher: the wrapped teacher (its ``advise``, ``demonstrate``, ``log``, ``operators``, ``rng_state`` and
+    ``state`` are used as they are); session: the record; experiment_names: one per experiment of the trainer
+    (an advised rollout holds a subset: the names are shown only when it holds all of them); who: the
+    ``teacher`` field of the records (e.g. ``"scripted"``).
+    """
+
+    def __init__(self, teacher: Any, session: SessionLog, *, who: str = "scripted",
+                 experiment_names: Sequence[str] = ()) -> None:
+        self.teacher = teacher
+        self.session = session
+        self.who = who
+        self.experiment_names = list(experiment_names)
+        self.log = getattr(teacher, "log", None)
+        if getattr(teacher, "operators", None) is not None:
+            self.operators = teacher.operators
+        self._demo_calls = 0
+
+    def advise(self, rollout: TensorDict, *, run: int) -> TensorDict:
+        from aopi_torch.f3mrp import final_pose_of
+
+        advice = self.teacher.advise(rollout, run=run)
+        E, B, _ = rollout.batch_size
+        fp = final_pose_of(rollout)
+        ops = getattr(self, "operators", None)
+        cols = {k: advice[k].tolist() for k in ("exp", "goal_idx", "operator", "param", "start", "stop")}
+        for e in range(E):
+            for b in range(B):
+                given = [i for i in range(advice.batch_size[0]) if cols["exp"][i] == e and cols["goal_idx"][i] == b]
+                self.session.write({
+                    "kind": "execution", "run": int(run), "exp": e, "goal_idx": b, "teacher": self.who,
+                    "experiment": self.experiment_names[e] if len(self.experiment_names) == E else f"experiment {e}",
+                    **execution_record(rollout, e, b, final_pose=fp),
+                    "advice": [{"operator": ops[cols["operator"][i]].name if ops else str(cols["operator"][i]),
+                                "param": ops[cols["operator"][i]].param_name(cols["param"][i]) if ops else "",
+                                "start": cols["start"][i], "stop": cols["stop"][i]} for i in given]})
+        return advice
+
+    def demonstrate(self, goals: torch.Tensor, *, noise_keys: torch.Tensor | None = None) -> TensorDict:
+        from .base import demonstrate_with_keys
+
+        demo = demonstrate_with_keys(self.teacher, goals, noise_keys)
+        run = self._demo_calls
+        self._demo_calls += 1
+        flat = demo.reshape(-1, demo.shape[-1])
+        if ("next", "pose") in flat.keys(include_nested=True):
+            valid = flat["valid"].to(torch.bool)
+            last = (valid.sum(-1) - 1).clamp_min(0)
+            fp = flat["next", "pose"][torch.arange(flat.shape[0]), last][None]
+            for i in range(flat.shape[0]):
+                self.session.write({"kind": "demonstration", "run": run, "index": i, "teacher": self.who,
+                                    **execution_record(flat[None], 0, i, final_pose=fp)})
+        return demo
+
+    def rng_state(self) -> dict[str, Any]:
+        return {"teacher": self.teacher.rng_state(), "session_bytes": self.session.size(),
+                "demo_calls": self._demo_calls}
+
+    def set_rng_state(self, state: dict[str, Any]) -> None:
+        self.teacher.set_rng_state(state["teacher"])
+        self.session.truncate(int(state["session_bytes"]))
+        self._demo_calls = int(state["demo_calls"])
+
+    def state(self) -> Any:
+        fn = getattr(self.teacher, "state", None)
+        return fn() if callable(fn) else None

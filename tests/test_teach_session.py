@@ -180,3 +180,22 @@ def test_teleoperation_ends_when_the_robot_stops_at_the_goal_not_before():
     short = drive_to(0.3)  # stops 0.7 m short: it goes on until the person is done (here: the time limit)
     assert short.batch_size[1] == int(round(20.0 * 30))
     assert bool((short["action"][0, :, 0] <= 0.5).all())
+
+
+def test_a_scripted_training_run_can_be_reviewed(tmp_path):
+    r = aopi("train", "--variant", "fb", "--seeds", "0,1", *SESSION, "--practice-runs", "2", "--regressor", "knn",
+             "--out", str(tmp_path / "run"), cwd=tmp_path)
+    assert r.returncode == 0, r.stderr[-2000:]
+    records = read_session(tmp_path / "run" / "session.jsonl")
+    kinds = [(x["kind"], x["run"]) for x in records]
+    assert kinds == [("demonstration", 0)] * 4 + [("execution", 1)] * 2 + [("execution", 2)] * 2
+    logged = sum(len(x["advice"]) for x in records if x["kind"] == "execution")
+    advised = [x for x in records if x["kind"] == "execution" and x["advice"]]
+    assert logged > 0 and all(0 <= a["start"] < a["stop"] <= len(x["pose"]) for x in advised for a in x["advice"])
+    ds = Dataset.load(tmp_path / "run" / "dataset")
+    # every recorded advice's points joined D as corrections of its run
+    L = ds.length
+    corr = [int((ds.data["source"][e, : L[e]] == int(Source.CORRECTION)).sum()) for e in range(2)]
+    want = [sum(a["stop"] - a["start"] for x in records if x["kind"] == "execution" and x["exp"] == e
+                for a in x["advice"]) for e in range(2)]
+    assert corr == want

@@ -45,7 +45,7 @@ def run(args: argparse.Namespace) -> int:
         for r in source.listing():
             what = (f"{'success' if r['success'] else 'failure'}, {r['advice']} advice"
                     if r["kind"] == "execution" else "demonstration")
-            print(f"{r['id']:4d}  run {r['run']:3d}  {r['kind']:13s} {r['teacher']:8s} {what}")
+            print(f"{r['id']:4d}  run {r['run']:3d}  {r['kind']:13s} {r['teacher']:8s} {r['experiment']:14s} {what}")
         return 0
     token = new_token()
     try:

@@ -19,7 +19,7 @@ def add_parser(subparsers: Any) -> None:
         help="develop one policy (base, fb, fb_h or m_demo) and save it for `aopi eval`",
         description="Demonstration phase, then practice runs with the chosen teacher (Algorithm 1). "
         "Saves DIR/config.json, DIR/experiments.json, DIR/dataset/ and DIR/regressor.pt (state_dict), "
-        "plus DIR/summary.json. With --teacher recorded, advice is replayed from --advice-log (a JSONL log "
+        "plus DIR/summary.json and DIR/session.jsonl (every execution and its advice: `aopi review DIR`). With --teacher recorded, advice is replayed from --advice-log (a JSONL log "
         "written by --record-advice or the F3MRP page); demonstrations come from --demos-file (e.g. what "
         "`aopi teach` recorded) or the scripted demonstrator.",
     )
@@ -74,8 +74,23 @@ def run(args: argparse.Namespace) -> int:
         ckpt = checkpoint_kwargs(args, "train")
     except ValueError as err:
         return fail(str(err))
-    callback, close = progress_callback(config, quiet=args.quiet)
     names = experiment_names(config.variants, config.seeds)
+    # DIR/session.jsonl: every execution and the advice it got, for `aopi review DIR` (a fresh run starts it
+    # anew; a resumed one continues it, cut back to the checkpoint)
+    from ..checkpoint import latest_round
+    from ..teachers.session import RecordingTeacher, SessionLog
+
+    session_path = Path(args.out) / "session.jsonl"
+    resuming = bool(ckpt) and args.resume and latest_round(args.checkpoint) is not None
+    try:
+        if Path(args.out).exists() and not Path(args.out).is_dir():
+            return fail(f"--out {args.out} is a file, not a folder")
+        if session_path.exists() and not resuming:
+            session_path.unlink()
+        teacher = RecordingTeacher(teacher, SessionLog(session_path), who=args.teacher, experiment_names=names)
+    except (OSError, ValueError) as err:
+        return fail(str(err))
+    callback, close = progress_callback(config, quiet=args.quiet)
     t0 = time.perf_counter()
     try:
         with TensorBoardLogger(None if args.no_tensorboard else args.logdir, names) as logger:
