@@ -30,6 +30,9 @@ class PageServer:
         family = socket.AF_INET6 if ":" in host else socket.AF_INET
         self.sock = socket.socket(family, socket.SOCK_STREAM)
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        # small JSON answers on kept-alive connections: without this, Nagle's algorithm and delayed ACKs add
+        # ~40 ms to every request (measured: 44 → under 5 ms); accepted sockets inherit it on Linux
+        self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         try:
             self.sock.bind((host, int(port)))
         except OSError:

@@ -305,6 +305,7 @@ async function send(list) {
     await api("advice", { run: ex.run, exp: ex.exp, goal_idx: ex.goal_idx, advice: list });
     setStatus(`run ${ex.run}: ${list.length ? list.length + " advice sent" : "no advice"} — re-deriving the policy…`);
     S.phase = "working";
+    schedulePoll(20);
     resetAdvice();
     drawSelection();
     setButtons();
@@ -425,7 +426,11 @@ function describe(st) {
   if (s.experiment) $("panel-experiment").textContent = s.experiment;
 }
 
+let pollTimer = null, pollBusy = false;
+function schedulePoll(ms) { clearTimeout(pollTimer); pollTimer = setTimeout(poll, ms); }
 async function poll() {
+  if (pollBusy) { schedulePoll(20); return; }
+  pollBusy = true;
   try {
     const st = await api("state");
     S.mode = st.mode;
@@ -437,10 +442,12 @@ async function poll() {
       await onPhase(st, was);
     }
   } catch (e) {
-    if (S.phase === "finished" || S.phase === "stopped") return;  // the session is over; its last word stays
+    if (S.phase === "finished" || S.phase === "stopped") { pollBusy = false; return; }  // its last word stays
     setStatus(e.status === 401 || e.status === 403 ? "this page needs the address aopi printed (with ?token=…)" : "connection lost: " + e.message);
   }
-  setTimeout(poll, S.phase === "demo" ? 200 : 250);
+  pollBusy = false;
+  if (S.phase === "finished" || S.phase === "stopped") return;
+  schedulePoll(S.phase === "advice" ? 250 : 50);  // quicker while the learner works: the next execution shows at once
 }
 
 async function onPhase(st, was) {
