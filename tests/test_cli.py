@@ -13,7 +13,7 @@ SMALL = ["--demos", "3", "--test-goals", "5", "--eval-every", "2", "--regressor"
          "--quiet", "--no-path-figures"]
 
 
-@pytest.mark.parametrize("command", [[], ["reproduce"], ["train"], ["eval"]])
+@pytest.mark.parametrize("command", [[], ["reproduce"], ["train"], ["eval"], ["teach"], ["review"]])
 def test_help_on_every_command(command, capsys):
     with pytest.raises(SystemExit) as exc:
         main([*command, "--help"])
@@ -22,6 +22,11 @@ def test_help_on_every_command(command, capsys):
     assert out.startswith("usage: aopi")
     if command == ["reproduce"]:
         assert "--seeds" in out and "--out" in out and "--logdir" in out
+    if command == ["teach"]:
+        for flag in ("--variant", "--seed", "--human-demos", "--record-demos", "--record-advice", "--host", "--port",
+                     "--no-browser", "--practice-runs", "--demos", "--test-goals", "--eval-every", "--goal-bounds",
+                     "--regressor", "--no-tensorboard", "--out", "--checkpoint", "--resume"):
+            assert flag in out, flag
     if command == ["train"]:
         assert "--variant" in out and "--advice-log" in out and "--record-advice" in out and "--regressor" in out
 
