@@ -155,8 +155,30 @@ def test_a_person_teaches_through_the_page(browser, tmp_path):
         page.screenshot(path=str(SHOTS / "teach_selection.png"))
         page.get_by_test_id("submit").click()
 
-        # practice run 2: No advice
+        # practice run 2: the keyboard (9 picks operator 9, space plays at true speed), Add then Undo, No advice
         wait_status(page, "run 2: execution 1 of 1", 120)
+        page.locator("body").click(position={"x": 5, "y": 5})
+        page.keyboard.press("9")
+        assert "selected" in page.get_by_test_id("op-stop_all_motion").get_attribute("class")
+        page.keyboard.press(" ")
+        t0 = time.monotonic()
+        time.sleep(1.0)
+        at = int(page.get_by_test_id("timeline").input_value())
+        page.keyboard.press(" ")
+        elapsed = time.monotonic() - t0
+        assert "play" in page.get_by_test_id("play").inner_text()
+        assert abs(at - 30 * elapsed) <= 8  # 30 samples a second, as recorded
+        m = n_vertices(page, "ground-path")
+        xa, ya = vertex_xy(page, m // 3)
+        xb, yb = vertex_xy(page, m // 3 + 10)
+        page.mouse.move(xa, ya)
+        page.mouse.down()
+        page.mouse.move(xb, yb, steps=5)
+        page.mouse.up()
+        page.get_by_test_id("add-advice").click()
+        assert page.locator("[data-testid=advice-list] li").count() == 1
+        page.get_by_test_id("undo").click()
+        assert page.locator("[data-testid=advice-list] li").count() == 0
         page.get_by_test_id("no-advice").click()
         assert teach.wait_exit(180) == 0, "".join(teach.err)[-3000:]
         wait_status(page, "finished", 10)

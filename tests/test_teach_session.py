@@ -199,3 +199,25 @@ def test_a_scripted_training_run_can_be_reviewed(tmp_path):
     want = [sum(a["stop"] - a["start"] for x in records if x["kind"] == "execution" and x["exp"] == e
                 for a in x["advice"]) for e in range(2)]
     assert corr == want
+
+
+def test_a_demonstration_loads_to_the_same_bits_whichever_file_holds_it(tmp_path):
+    """What the page adds to D (each demonstration's recorded form, alone) is what a replay of the whole
+    file adds: observations are recomputed per demonstration, not in one batched call whose float32 rounding
+    would depend on the other demonstrations in the file."""
+    from aopi_torch.experiments import make_goal_sets
+    from aopi_torch.teachers import Demonstrator
+    from aopi_torch.teachers.demo_files import append_demonstrations, recorded_form
+
+    goals = make_goal_sets([4], num_demos=24, num_practice=1, num_test=1).demo
+    demos = Demonstrator(seed=0).demonstrate(goals, noise_keys=torch.tensor([4]))
+    path = tmp_path / "demos.csv"
+    alone = []
+    for b in range(goals.shape[1]):
+        alone.append(recorded_form(demos[:, b : b + 1]))
+        assert append_demonstrations(demos[:, b : b + 1], path) == b
+    pool = load_demonstrations(path)
+    for i, one in enumerate(alone):
+        n = int(one["valid"].sum())
+        assert torch.equal(one["observation"][0, :n], pool["observation"][i, :n]), i
+        assert torch.equal(one["action"][0, :n], pool["action"][i, :n]), i

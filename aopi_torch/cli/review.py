@@ -8,7 +8,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from .teach import _port
+from .teach import _port, open_browser
 
 __all__ = ["add_parser"]
 
@@ -56,9 +56,7 @@ def run(args: argparse.Namespace) -> int:
     url = server.url(token)
     print(f"F3MRP review page: {url}  ({len(records)} records; Ctrl-C stops)", flush=True)
     if not args.no_browser:
-        import webbrowser
-
-        webbrowser.open(url)
+        open_browser(url)
     try:
         while True:
             time.sleep(0.5)

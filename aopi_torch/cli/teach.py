@@ -10,7 +10,22 @@ from typing import Any
 
 from .reproduce import add_experiment_args, checkpoint_kwargs, config_from_args, progress_callback
 
-__all__ = ["add_parser"]
+__all__ = ["add_parser", "open_browser"]
+
+
+def open_browser(url: str) -> None:
+    """Open ``url`` in the desktop's browser; on a machine without a display (ssh, a container) say so instead
+    of letting ``webbrowser`` start a console browser that would take over the terminal."""
+    import os
+    import webbrowser
+
+    if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        print("(no display here: open the address above in a browser, e.g. through an ssh tunnel)", flush=True)
+        return
+    try:
+        webbrowser.open(url)
+    except webbrowser.Error:
+        print("(could not start a browser: open the address above yourself)", flush=True)
 
 
 def _seed(text: str) -> int:
@@ -146,9 +161,7 @@ def run(args: argparse.Namespace) -> int:
     url = server.url(token)
     print(f"F3MRP teacher page: {url}", flush=True)
     if not args.no_browser:
-        import webbrowser
-
-        webbrowser.open(url)
+        open_browser(url)
 
     bar, close = progress_callback(config, quiet=args.quiet)
     R = config.runs_for(args.variant)
