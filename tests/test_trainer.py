@@ -388,3 +388,47 @@ def test_reproduction_improvement_policies_beat_base_and_feedback_datasets_stay_
     # feedback and more demonstration both cut the position error to a fraction of Base's
     for v in ("fb", "fb_h", "m_demo"):
         assert mean("pos_error_m", v) < 0.5 * mean("pos_error_m", "base")
+
+
+def test_scores_are_of_the_true_final_pose_not_the_odometry(small_run):
+    """The test set is scored on where the robot really ended (true pose), which its drifting odometry does not
+    know: recompute the final evaluation's rollout from public pieces and compare, error by error."""
+    from aopi_torch.envs import SegwayEnv, final_pose, rollout
+    from aopi_torch.envs.noise import CounterNoise, mix_key
+    from aopi_torch.experiments import make_goal_sets
+    from aopi_torch.metrics import final_errors
+
+    cfg, res = small_run.config, small_run
+    sets = make_goal_sets(cfg.seeds, num_demos=cfg.num_demos, num_practice=max(cfg.max_runs, 1),
+                          num_test=cfg.num_test_goals, goal_bounds=cfg.goal_bounds)
+    seed_of = torch.tensor([cfg.seeds.index(s) for _, s in res.experiments])
+    goals = sets.test[seed_of]
+    keys = torch.tensor([mix_key(s, 3, int(n)) for (_, s), n in zip(res.experiments, res.practice_runs.tolist())])
+    env = SegwayEnv(batch_size=list(goals.shape[:2]), max_steps=cfg.max_steps)
+    with torch.no_grad():
+        ro = rollout(env, res.regressor.predict, goals, max_steps=cfg.max_steps, noise=CounterNoise(keys))
+    true = final_errors(final_pose(ro), goals)
+    valid = ro["valid"]
+    last = (valid.sum(-1) - 1).clamp_min(0)
+    odom_end = ro["next", "odom"].gather(-2, last[..., None, None].expand(*last.shape, 1, 3)).squeeze(-2)
+    believed = final_errors(odom_end, goals)
+    assert not torch.allclose(true.pos_error_m, believed.pos_error_m, atol=1e-3)  # the odometry has drifted
+    assert torch.allclose(res.final["pos_error_m"], true.pos_error_m.mean(-1), atol=1e-6)
+    assert torch.allclose(res.final["heading_error_rad"], true.heading_error_rad.mean(-1), atol=1e-6)
+    assert torch.equal(res.final["success_rate"], true.success.float().mean(-1))
+
+
+def test_the_policy_is_re_derived_from_the_final_dataset(small_run):
+    """After the last corrections the regressor is refitted (Algorithm 1, line 19): the trainer's final policy
+    predicts exactly what a fresh fit on the final D predicts (knn: no warm start, so exactly), and not what the
+    demonstrations alone give."""
+    from aopi_torch.regressors import make
+
+    res = small_run
+    q = torch.rand(res.dataset.num_experiments, 64, 3) * torch.tensor([20.0, 6.0, 6.0]) - torch.tensor([0, 3.0, 3.0])
+    fresh = make("knn")
+    fresh.fit(res.dataset)
+    assert torch.equal(res.regressor.predict(q), fresh.predict(q))
+    mask = res.dataset.mask()
+    later = (res.dataset.data["run"][:, : mask.shape[1]] > 0) & mask
+    assert bool(later.any())  # corrections and demonstrations were added after run 0
