@@ -72,6 +72,8 @@ class RunState:
     curve_run: list[torch.Tensor] = field(default_factory=list)
     env_rng: dict[str, torch.Tensor] = field(default_factory=dict)
     seconds: float = 0.0
+    #: ``[E, R+1, K]`` teacher-effort counters (``aopi_torch.interactive.EFFORT_KEYS``)
+    effort: torch.Tensor | None = None
 
     @classmethod
     def start(cls, E: int, rounds: int, n_src: int, n_ops: int) -> RunState:
@@ -80,9 +82,11 @@ class RunState:
         >>> RunState.start(2, 4, 3, 9).added.shape
         torch.Size([2, 4, 3])
         """
+        from .interactive import EFFORT_KEYS
+
         z = lambda *shape: torch.zeros(*shape, dtype=torch.int64)
         return cls(0, z(E, rounds), z(E, rounds, n_src), z(E, rounds, n_ops), z(E),
-                   torch.zeros(E, dtype=torch.bool), z(E), torch.zeros(E))
+                   torch.zeros(E, dtype=torch.bool), z(E), torch.zeros(E), effort=z(E, rounds, len(EFFORT_KEYS)))
 
     def to_dict(self) -> dict[str, Any]:
         return {f.name: getattr(self, f.name) for f in fields(self)}

@@ -15,9 +15,10 @@ from typing import Any, Literal
 
 __all__ = ["DEFAULT_PRACTICE_RUNS", "VARIANTS", "TrainConfig", "Variant"]
 
-Variant = Literal["base", "fb", "fb_h", "m_demo"]
-VARIANTS: tuple[str, ...] = ("base", "fb", "fb_h", "m_demo")
-DEFAULT_PRACTICE_RUNS: dict[str, int] = {"base": 0, "fb": 60, "fb_h": 59, "m_demo": 51}
+Variant = Literal["base", "fb", "fb_h", "m_demo", "dagger", "hg_dagger"]
+#: the source's four policies, then DAgger and HG-DAgger (``aopi_torch.interactive``) on FB's practice budget
+VARIANTS: tuple[str, ...] = ("base", "fb", "fb_h", "m_demo", "dagger", "hg_dagger")
+DEFAULT_PRACTICE_RUNS: dict[str, int] = {"base": 0, "fb": 60, "fb_h": 59, "m_demo": 51, "dagger": 60, "hg_dagger": 60}
 
 
 @dataclass
@@ -32,7 +33,7 @@ class TrainConfig:
     """
 
     seeds: list[int] = field(default_factory=lambda: [0, 1, 2, 3, 4])
-    variants: list[str] = field(default_factory=lambda: list(VARIANTS))
+    variants: list[str] = field(default_factory=lambda: ["base", "fb", "fb_h", "m_demo"])
     #: practice runs per variant; missing variants take DEFAULT_PRACTICE_RUNS
     practice_runs: dict[str, int] = field(default_factory=dict)
     #: FB-H: practice runs of more demonstration before switching to feedback only

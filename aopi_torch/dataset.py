@@ -42,6 +42,10 @@ class Source(IntEnum):
     DEMO = 0
     CORRECTION = 1
     MORE_DEMO = 2
+    #: DAgger: a visited state labelled with the expert's action
+    EXPERT_LABEL = 3
+    #: HG-DAgger: a step of a takeover, as the teacher drove it
+    TAKEOVER = 4
 
 
 def _sha256(path: Path) -> str:
@@ -233,7 +237,7 @@ class Dataset:
 
         >>> ds = Dataset.from_tensors(torch.zeros(4, 3), torch.zeros(4, 2))
         >>> ds.counts_by_source().tolist()
-        [[4, 0, 0]]
+        [[4, 0, 0, 0, 0]]
         """
         src = self.data["source"][:, : self.max_length]
         onehot = torch.nn.functional.one_hot(src, num_classes=len(Source)) * self.mask()[..., None]

@@ -29,6 +29,7 @@ from matplotlib.figure import Figure
 
 __all__ = [
     "POLICY_LABELS",
+    "success_vs_effort_figure",
     "dataset_growth_figure",
     "final_errors_figure",
     "ground_paths_figure",
@@ -37,8 +38,10 @@ __all__ = [
     "save_summary_figures",
 ]
 
-POLICY_LABELS = {"base": "Base", "fb": "FB", "fb_h": "FB-H", "m_demo": "M-Demo"}
-_COLORS = {"base": "tab:gray", "fb": "tab:blue", "fb_h": "tab:green", "m_demo": "tab:orange"}
+POLICY_LABELS = {"base": "Base", "fb": "FB", "fb_h": "FB-H", "m_demo": "M-Demo", "dagger": "DAgger",
+                 "hg_dagger": "HG-DAgger"}
+_COLORS = {"base": "tab:gray", "fb": "tab:blue", "fb_h": "tab:green", "m_demo": "tab:orange", "dagger": "tab:red",
+           "hg_dagger": "tab:purple"}
 
 
 def _policies(summary: Mapping[str, Any]) -> list[str]:
@@ -231,13 +234,34 @@ def ground_paths_image(
     return img
 
 
+def success_vs_effort_figure(summary: Mapping[str, Any]) -> Figure:
+    """Fig. 7 (beyond the source): test-set success of intermediate policies against the teacher's cumulative
+    time (``aopi_torch.interactive.EffortModel``), one curve per variant (mean over seeds)."""
+    fig, ax = plt.subplots(figsize=(7, 4.2), constrained_layout=True)
+    for n in _policies(summary):
+        curve = summary["policies"][n]["curve"]
+        if not curve or "teacher_time_s" not in curve[0]:
+            continue
+        t = [c["teacher_time_s"] / 60 for c in curve]
+        ax.plot(t, [100 * c["success_rate"] for c in curve], "-" if n != "base" else "o", marker=".",
+                color=_COLORS.get(n), label=POLICY_LABELS.get(n, n))
+    ax.set_xlabel("cumulative teacher time [min] (estimated)")
+    ax.set_ylabel("test-set success [%]")
+    ax.set_title("Success against teacher effort (mean over seeds)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    return fig
+
+
 def save_summary_figures(summary: Mapping[str, Any], out_dir: str | os.PathLike, *, dpi: int = 120) -> list[str]:
-    """Write ``fig4_final_errors.png``, ``fig5_intermediate_errors.png``, ``fig6_dataset_growth.png``."""
+    """Write ``fig4_final_errors.png``, ``fig5_intermediate_errors.png``, ``fig6_dataset_growth.png`` and
+    ``fig7_success_vs_effort.png``."""
     paths = []
     for name, make in (
         ("fig4_final_errors.png", final_errors_figure),
         ("fig5_intermediate_errors.png", intermediate_errors_figure),
         ("fig6_dataset_growth.png", dataset_growth_figure),
+        ("fig7_success_vs_effort.png", success_vs_effort_figure),
     ):
         fig = make(summary)
         path = os.path.join(os.fspath(out_dir), name)

@@ -33,7 +33,8 @@ from .logging import TensorBoardLogger
 from .metrics import mean_ci95
 from .trainer import RoundInfo, Trainer, TrainResult, experiment_names
 
-__all__ = ["PAPER_SUCCESS_PERCENT", "build_summary", "format_table", "reproduce", "write_summary"]
+__all__ = ["PAIRED", "PAPER_SUCCESS_PERCENT", "build_summary", "format_table", "paired_comparison", "reproduce",
+           "write_summary"]
 
 #: Table 2 of the source: execution percent success on the test set
 PAPER_SUCCESS_PERCENT = {"base": 32, "fb": 88, "fb_h": 92, "m_demo": 80}
@@ -80,12 +81,61 @@ def build_summary(result: TrainResult) -> dict[str, Any]:
         entry: dict[str, Any] = {k: mean_ci95(vals[k][:, -1], _BOUNDS[k]) for k in _KEYS}  # final evaluation
         entry["practice_runs"] = int(result.practice_runs[idx].max())
         points = sorted(set(runs_at[mask].tolist()))
+        effort = None if result.effort is None else result.effort[idx]  # [S, R+1, K]
+        seconds = None
+        if effort is not None:
+            from .interactive import EFFORT_KEYS, EffortModel
+
+            total = effort.sum(1).to(torch.float32)  # [S, K]
+            entry["teacher_effort"] = {k: mean_ci95(total[:, j], (0.0, math.inf)) for j, k in enumerate(EFFORT_KEYS)}
+            # cumulative teacher time after each run, [S, R+1]
+            seconds = EffortModel().seconds(effort.cumsum(1), dt_s=_DT_S)
+            entry["teacher_effort"]["teacher_time_s"] = mean_ci95(seconds[:, -1], (0.0, math.inf))
         entry["curve"] = [
-            {"run": int(x), **{k: float(_value_at(vals[k], mask, runs_at, x).mean()) for k in _KEYS}}
+            {"run": int(x), **{k: float(_value_at(vals[k], mask, runs_at, x).mean()) for k in _KEYS},
+             **({} if seconds is None else {"teacher_time_s": float(seconds[:, min(int(x), seconds.shape[1] - 1)].mean())})}
             for x in points
         ]
         policies[v] = entry
-    return {"seeds": list(cfg.seeds), "config": cfg.to_dict(), "policies": policies}
+    out: dict[str, Any] = {"seeds": list(cfg.seeds), "config": cfg.to_dict(), "policies": policies}
+    comparisons = [paired_comparison(out, a, b) for a, b in PAIRED if a in policies and b in policies]
+    if comparisons:
+        out["paired"] = comparisons
+    return out
+
+
+#: the paired comparisons printed and kept in ``summary.json["paired"]``: (a, b) → a − b over seeds
+PAIRED = (("fb", "m_demo"), ("fb", "dagger"), ("fb", "hg_dagger"))
+_DT_S = 1.0 / 30.0
+
+
+def paired_comparison(summary: dict[str, Any], a: str, b: str, key: str = "success_rate") -> dict[str, Any]:
+    """Paired t-test over seeds of the final ``key`` of policies ``a`` and ``b`` (each seed gives both the same
+    demonstrations, practice goals and test set, so the seeds pair): mean difference ``a − b``, its 95 %
+    t interval, ``t`` and the two-sided ``p`` (``scipy.stats.ttest_rel``); None where one seed gives no spread.
+
+    >>> s = {"policies": {"fb": {"success_rate": {"per_seed": [0.9, 0.8, 0.85]}},
+    ...                   "m_demo": {"success_rate": {"per_seed": [0.8, 0.8, 0.7]}}}}
+    >>> r = paired_comparison(s, "fb", "m_demo"); round(r["mean_diff"], 4), round(r["t"], 4), round(r["p"], 4)
+    (0.0833, 1.8898, 0.1994)
+    """
+    from scipy import stats
+
+    xa = [float(v) for v in summary["policies"][a][key]["per_seed"]]
+    xb = [float(v) for v in summary["policies"][b][key]["per_seed"]]
+    d = [p - q for p, q in zip(xa, xb)]
+    n = len(d)
+    mean = sum(d) / n
+    out: dict[str, Any] = {"a": a, "b": b, "key": key, "n": n, "mean_diff": mean, "ci95": [None, None],
+                           "t": None, "p": None}
+    if n >= 2:
+        sd = (sum((x - mean) ** 2 for x in d) / (n - 1)) ** 0.5
+        half = float(stats.t.ppf(0.975, n - 1)) * sd / n**0.5
+        out["ci95"] = [mean - half, mean + half]
+        if sd > 0:
+            res = stats.ttest_rel(xa, xb)
+            out["t"], out["p"] = float(res.statistic), float(res.pvalue)
+    return out
 
 
 def write_summary(summary: dict[str, Any], path: str | os.PathLike) -> None:
@@ -106,17 +156,38 @@ def format_table(summary: dict[str, Any]) -> str:
     from .figures import POLICY_LABELS
 
     n = len(summary["seeds"])
-    head = (f"{'policy':<8} {'success % [95% CI]':<22} {'paper %':>7}  {'pos error m':<20} "
+    w = max([8] + [len(POLICY_LABELS.get(k, k)) for k in summary["policies"]])
+    head = (f"{'policy':<{w}} {'success % [95% CI]':<22} {'paper %':>7}  {'pos error m':<20} "
             f"{'heading error rad':<20} {'dataset size':<24} {'runs':>4}")
     lines = [f"Table 2 analogue — test-set success over {n} seed(s), mean [95% CI]", head, "-" * len(head)]
     for name, p in summary["policies"].items():
         paper = PAPER_SUCCESS_PERCENT.get(name)
         lines.append(
-            f"{POLICY_LABELS.get(name, name):<8} {_fmt_stat(p['success_rate'], 100.0, 1):<22} "
+            f"{POLICY_LABELS.get(name, name):<{w}} {_fmt_stat(p['success_rate'], 100.0, 1):<22} "
             f"{'' if paper is None else paper:>7}  {_fmt_stat(p['pos_error_m']):<20} "
             f"{_fmt_stat(p['heading_error_rad']):<20} {_fmt_stat(p['dataset_size'], 1.0, 0):<24} "
             f"{p['practice_runs']:>4}"
         )
+    if any("teacher_effort" in p for p in summary["policies"].values()):
+        head = (f"{'policy':<10} {'teacher time min':<22} {'advice':>7} {'labelled':>9} {'takeovers':>9} "
+                f"{'takeover steps':>14} {'demos':>6} {'demo steps':>10}")
+        lines += ["", "Teacher effort per seed (total over the run, mean [95% CI]; time from aopi_torch.interactive."
+                      "EffortModel)", head, "-" * len(head)]
+        for name, p in summary["policies"].items():
+            te = p.get("teacher_effort")
+            if te is None:
+                continue
+            mean = lambda k: te[k]["mean"]  # noqa: E731
+            lines.append(
+                f"{POLICY_LABELS.get(name, name):<10} {_fmt_stat(te['teacher_time_s'], 1 / 60, 1):<22} "
+                f"{mean('advice'):>7.0f} {mean('points_labelled'):>9.0f} {mean('takeovers'):>9.0f} "
+                f"{mean('takeover_steps'):>14.0f} {mean('demos'):>6.0f} {mean('demo_steps'):>10.0f}")
+    for c in summary.get("paired", []):
+        lo, hi = c["ci95"]
+        ci = "" if lo is None else f" [{100 * lo:+.1f}, {100 * hi:+.1f}]"
+        tp = "" if c["t"] is None else f", t = {c['t']:.2f}, p = {c['p']:.3f}"
+        lines.append(f"paired over {c['n']} seeds: {POLICY_LABELS.get(c['a'], c['a'])} − "
+                     f"{POLICY_LABELS.get(c['b'], c['b'])} success {100 * c['mean_diff']:+.1f} points{ci}{tp}")
     return "\n".join(lines)
 
 

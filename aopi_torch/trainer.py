@@ -79,6 +79,7 @@ __all__ = [
 ]
 
 _SOURCE_NAMES = {int(s): s.name.lower() for s in Source}
+_EFF = {name: i for i, name in enumerate(__import__("aopi_torch.interactive", fromlist=["EFFORT_KEYS"]).EFFORT_KEYS)}
 # counter-noise streams (envs.noise): key = mix_key(seed, stream, count)
 _STREAM_DEMO, _STREAM_PRACTICE, _STREAM_EVAL = 1, 2, 3
 
@@ -114,7 +115,8 @@ class TrainResult:
     scores every experiment's final policy; final: ``key -> [E]`` of that last evaluation;
     practice_runs: ``[E]`` runs done;
     sizes: ``[E, R+1]`` dataset size after each run (run 0 = demonstrations); added: ``[E, R+1, 3]`` points
-    added per run by :class:`Source`; operator_counts: ``[E, R+1, n_ops]`` advice per operator.
+    added per run by :class:`Source`; operator_counts: ``[E, R+1, n_ops]`` advice per operator; effort:
+    ``[E, R+1, K]`` what the teacher did per run (:data:`aopi_torch.interactive.EFFORT_KEYS`).
     """
 
     config: TrainConfig
@@ -131,6 +133,8 @@ class TrainResult:
     regressor: Any
     seconds: float = 0.0
     extra: dict[str, Any] = field(default_factory=dict)
+    #: ``[E, R+1, K]`` teacher-effort counters per run (``aopi_torch.interactive.EFFORT_KEYS``)
+    effort: torch.Tensor | None = None
 
     @property
     def names(self) -> list[str]:
@@ -159,6 +163,8 @@ class Trainer:
         callback: called with a :class:`RoundInfo` after the demonstration phase and every round
             (the CLI draws its progress bar with it).
         path_figures: log a ground-path figure of the test set per experiment at each evaluation.
+        expert: DAgger's and HG-DAgger's expert, with ``ideal_action(pose [..., 3], goal) -> action``
+            (default: the scripted demonstrator's noise-free control law).
 
     >>> cfg = TrainConfig(seeds=[0], variants=["base", "fb"], practice_runs={"fb": 2}, num_demos=2,
     ...                   num_test_goals=3, eval_every=1, regressor="knn", max_steps=90)
@@ -179,6 +185,7 @@ class Trainer:
         callback: Callable[[RoundInfo], None] | None = None,
         path_figures: bool = True,
         operators: Sequence[Any] | None = None,
+        expert: Any = None,
     ) -> None:
         self.config = config
         self.experiments = [(v, s) for v in config.variants for s in config.seeds]
@@ -227,6 +234,14 @@ class Trainer:
 
             operators = POSITIONING
         self.operators = tuple(operators)
+        # DAgger / HG-DAgger's expert: ``ideal_action(pose, goal)`` on the true pose (default: the scripted
+        # demonstrator's noise-free law)
+        if expert is None and any(v in ("dagger", "hg_dagger") for v in self.variant):
+            from .teachers.demonstrator import Demonstrator
+
+            kw = {} if env_params is None else {"robot": env_params}
+            expert = Demonstrator(seed=0, **kw)
+        self.expert = expert
         self.dataset: Dataset | None = None
         self.regressor: Any = None
 
@@ -317,6 +332,56 @@ class Trainer:
             obs[si], act[si], mask=valid[si] & who[:, None], source=int(source), run=run, step=step[si]
         )
 
+    def _count_demos(self, effort_r: torch.Tensor, demo: TensorDict, who: torch.Tensor) -> None:
+        """Add per-seed demonstrations ``[S, B, T]`` to the effort counters ``[E, K]`` of experiments ``who``."""
+        valid = demo["valid"].to(torch.bool)
+        steps = valid.sum((-1, -2))[self.seed_index]  # [E]
+        w = who.to(torch.int64)
+        effort_r[:, _EFF["demos"]] += w * valid.shape[1]
+        effort_r[:, _EFF["demo_steps"]] += w * steps
+        effort_r[:, _EFF["points_labelled"]] += w * steps
+
+    def _interactive_round(self, env: Any, goals: torch.Tensor, sub: torch.Tensor, run: int,
+                           dagger: torch.Tensor, effort: torch.Tensor) -> None:
+        """One DAgger / HG-DAgger practice round for experiments ``sub [E']`` on ``goals [E', B, 3]``."""
+        from .interactive import expert_rollout, linear_beta
+
+        reg, E = self.regressor, self.E
+
+        def learner(obs: torch.Tensor) -> torch.Tensor:
+            full = obs.new_zeros(E, *obs.shape[1:])
+            full[sub] = obs
+            return reg.predict(full)[sub]
+
+        beta = torch.where(dagger, linear_beta(run), 0.0)
+        ro, expert_act, drove = expert_rollout(
+            env.consts, learner, self.expert.ideal_action, goals, beta=beta, gate=~dagger,
+            keys=self._keys(_STREAM_PRACTICE, run)[sub], max_steps=self.config.max_steps or env.max_steps,
+        )
+        valid = ro["valid"].to(torch.bool)
+        label = torch.clamp(expert_act, env.consts.act_low, env.consts.act_high)
+        act = torch.where(dagger[:, None, None, None], label, ro["action"])  # HG: the teacher's executed command
+        keep = torch.where(dagger[:, None, None], valid, drove)  # DAgger: every visited state; HG: takeovers
+        Ep, B, T = valid.shape
+        obs_f = torch.zeros(E, B * T, ro["observation"].shape[-1])
+        act_f = torch.zeros(E, B * T, 2)
+        mask_f = torch.zeros(E, B * T, dtype=torch.bool)
+        obs_f[sub] = ro["observation"].reshape(Ep, B * T, -1)
+        act_f[sub] = act.reshape(Ep, B * T, 2)
+        mask_f[sub] = keep.reshape(Ep, B * T)
+        step = torch.arange(T).repeat(B).expand(E, B * T)
+        for source, rows in ((Source.EXPERT_LABEL, dagger), (Source.TAKEOVER, ~dagger)):
+            who = torch.zeros(E, dtype=torch.bool)
+            who[sub[rows]] = True
+            if bool(who.any()):
+                self.dataset.append(obs_f, act_f, mask=mask_f & who[:, None], source=int(source), run=run, step=step)
+        effort[sub, run, _EFF["shown"]] += B
+        effort[sub, run, _EFF["watched_steps"]] += valid.sum((-1, -2))
+        effort[sub, run, _EFF["points_labelled"]] += keep.sum((-1, -2))
+        taken = drove.any(-1) & ~dagger[:, None]  # [E', B]
+        effort[sub, run, _EFF["takeovers"]] += taken.sum(-1)
+        effort[sub, run, _EFF["takeover_steps"]] += (drove & ~dagger[:, None, None]).sum((-1, -2))
+
     def _evaluate(self, env: Any, goals: torch.Tensor, runs_done: torch.Tensor) -> tuple[FinalErrors, TensorDict]:
         """Roll every policy out on the test goals ``[E, N, 3]``; an experiment's noise is keyed by its seed
         and its runs done, so a policy scored twice (a finished experiment) gets the same score."""
@@ -358,6 +423,8 @@ class Trainer:
         is_fb = torch.tensor([v == "fb" for v in variant])
         is_fbh = torch.tensor([v == "fb_h" for v in variant])
         is_md = torch.tensor([v == "m_demo" for v in variant])
+        is_dagger = torch.tensor([v == "dagger" for v in variant])
+        is_hg = torch.tensor([v == "hg_dagger" for v in variant])
         R = int(self.runs.max()) if E else 0
         n_ops = len(self.operators)
         ckpt = None
@@ -381,7 +448,9 @@ class Trainer:
             mse = self._fit()
             st.sizes[:, 0] = self.dataset.length
             st.added[:, 0] = self.dataset.counts_by_source()
-            self._log_round(0, torch.ones(E, dtype=torch.bool), st.added[:, 0], st.operator_counts[:, 0], mse)
+            self._count_demos(st.effort[:, 0], demo, torch.ones(E, dtype=torch.bool))
+            self._log_round(0, torch.ones(E, dtype=torch.bool), st.added[:, 0], st.operator_counts[:, 0], mse,
+                            st.effort)
 
         test_goals = self.goal_sets.test[self.seed_index]  # [E, N, 3]
         envs = {"practice": self._env([E, B], salt=0) if R > 0 else None,
@@ -389,6 +458,7 @@ class Trainer:
         for name, rng_state in st.env_rng.items():
             envs[name].rng.set_state(rng_state)
         sizes, added, op_counts, done_runs = st.sizes, st.added, st.operator_counts, st.done_runs
+        effort = st.effort
 
         def evaluate(who: torch.Tensor) -> dict[str, torch.Tensor]:
             errs, ro = self._evaluate(envs["eval"], test_goals, done_runs)
@@ -455,17 +525,28 @@ class Trainer:
                     op_counts[:, r] = torch.bincount(
                         exp * n_ops + advice["operator"], minlength=E * n_ops
                     ).reshape(E, n_ops)
+                    effort[:, r, _EFF["advice"]] = op_counts[:, r].sum(-1)
+                    effort[:, r, _EFF["points_labelled"]] += full["mask"].sum(-1)
+                effort[sub, r, _EFF["shown"]] += B
+                effort[sub, r, _EFF["watched_steps"]] += ro["valid"].sum((-1, -2))
+            if bool((active & (is_dagger | is_hg)).any()):
+                # DAgger / HG-DAgger: the learner executes with the expert mixed in or taking over; the expert's
+                # labels (every visited state / the takeover steps) join D
+                sub = (active & (is_dagger | is_hg)).nonzero().flatten()
+                self._interactive_round(envs["practice"], goals_s[self.seed_index[sub]], sub, r, is_dagger[sub],
+                                        effort)
             if bool(demo_mode.any()):
                 # M-Demo: the teacher demonstrates the practice goal; the whole demonstration joins D
                 demo = self._demonstrate(goals_s, r)
                 self._append_demos(demo, demo_mode, source=Source.MORE_DEMO, run=r)
+                self._count_demos(effort[:, r], demo, demo_mode)
 
             done_runs += active.to(torch.int64)
             added[:, r] = self.dataset.counts_by_source() - before
             sizes[:, r] = self.dataset.length
             changed = bool(added[:, r].sum() > 0)
             mse = self._fit() if changed else None  # line 19: re-derive (warm-started)
-            self._log_round(r, active, added[:, r], op_counts[:, r], mse)
+            self._log_round(r, active, added[:, r], op_counts[:, r], mse, effort)
 
             # intermediate policies (Fig. 5); the final evaluation after the loop covers run R
             evaluated = r % cfg.eval_every == 0 and r < R
@@ -513,7 +594,7 @@ class Trainer:
             config=cfg, experiments=list(self.experiments), curve_run=runs_at, curve=curve,
             curve_mask=curve_mask, final=final, practice_runs=done_runs, sizes=sizes, added=added,
             operator_counts=op_counts, dataset=self.dataset, regressor=self.regressor,
-            seconds=st.seconds + time.perf_counter() - t_start,
+            seconds=st.seconds + time.perf_counter() - t_start, effort=effort,
         )
 
     def _hparams(self, e: int, runs_done: int) -> dict[str, Any]:
@@ -526,7 +607,7 @@ class Trainer:
         }
 
     def _log_round(self, run: int, active: torch.Tensor, added: torch.Tensor, ops: torch.Tensor,
-                   mse: torch.Tensor | None) -> None:
+                   mse: torch.Tensor | None, effort: torch.Tensor | None = None) -> None:
         log = self.logger
         if not log.enabled:
             return
@@ -544,3 +625,10 @@ class Trainer:
             for j, op in enumerate(self.operators):
                 name = getattr(op, "name", str(j))
                 log.scalars(f"teacher/operator/{name}", ops[:, j], run, mask=active)
+        if effort is not None:
+            from .interactive import EFFORT_KEYS, EffortModel
+
+            for j, name in enumerate(EFFORT_KEYS):
+                log.scalars(f"teacher/effort/{name}", effort[:, run, j], run, mask=active)
+            seconds = EffortModel().seconds(effort[:, : run + 1].sum(1), dt_s=1.0 / 30.0)
+            log.scalars("teacher/effort/time_s_cumulative", seconds, run, mask=active)

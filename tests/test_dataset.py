@@ -76,7 +76,7 @@ def test_views_masks_and_counts() -> None:
     assert ds.view().batch_size == torch.Size([3, 9])
     assert ds.observation.shape == (3, 9, 3) and ds.action.shape == (3, 9, 2)
     assert ds.mask().sum(1).tolist() == [9, 6, 4]
-    assert ds.counts_by_source().tolist() == [[5, 4, 0], [2, 4, 0], [0, 4, 0]]
+    assert ds.counts_by_source().tolist() == [[5, 4, 0, 0, 0], [2, 4, 0, 0, 0], [0, 4, 0, 0, 0]]
     assert ds.data["run"][2, :4].tolist() == [3, 3, 3, 3]
     assert ds.data["operator"][1, :6].tolist() == [-1, -1, 4, 4, 4, 4]
     # padding is zero and stays out of the mask
@@ -104,7 +104,7 @@ def test_from_tensors() -> None:
     assert ds.length.tolist() == [6, 2]
     assert torch.equal(ds.observation[1, :2], obs[1, :2])
     flat = Dataset.from_tensors(obs[0], act[0], source=Source.CORRECTION)
-    assert flat.num_experiments == 1 and flat.counts_by_source().tolist() == [[0, 6, 0]]
+    assert flat.num_experiments == 1 and flat.counts_by_source().tolist() == [[0, 6, 0, 0, 0]]
     with pytest.raises(ValueError):
         Dataset.from_tensors(obs, act, torch.tensor([7, 2]))
 

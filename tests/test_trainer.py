@@ -310,8 +310,16 @@ def test_reproduce_writes_summary_schema_and_figures(tmp_path):
         runs = [c["run"] for c in p["curve"]]
         assert runs == ([0] if name == "base" else [0, 2])
         assert p["curve"][-1]["success_rate"] == pytest.approx(p["success_rate"]["mean"])
-        assert set(p["curve"][0]) == {"run", "success_rate", "pos_error_m", "heading_error_rad", "dataset_size"}
-    for fig in ("fig4_final_errors.png", "fig5_intermediate_errors.png", "fig6_dataset_growth.png"):
+        assert set(p["curve"][0]) == {"run", "success_rate", "pos_error_m", "heading_error_rad", "dataset_size",
+                                      "teacher_time_s"}
+        effort = p["teacher_effort"]
+        assert set(effort) == {"shown", "advice", "points_labelled", "takeovers", "takeover_steps", "demos",
+                               "demo_steps", "watched_steps", "teacher_time_s"}
+        assert all(set(stat) == {"mean", "ci95", "per_seed"} for stat in effort.values())
+        assert effort["demos"]["per_seed"] == [3.0, 3.0]  # every policy paid for the 3 demonstrations
+    assert [(c["a"], c["b"]) for c in on_disk["paired"]] == [("fb", "m_demo")]
+    for fig in ("fig4_final_errors.png", "fig5_intermediate_errors.png", "fig6_dataset_growth.png",
+                "fig7_success_vs_effort.png"):
         assert (tmp_path / fig).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 

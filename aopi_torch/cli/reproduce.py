@@ -51,8 +51,8 @@ def parse_seeds(text: str) -> list[int]:
 def parse_practice_runs(text: str) -> dict[str, int]:
     """``"fb=60,fb_h=59,m_demo=51"`` → dict; one bare number sets every improvement variant.
 
-    >>> parse_practice_runs("fb=3,m_demo=2"), parse_practice_runs("4")
-    ({'fb': 3, 'm_demo': 2}, {'fb': 4, 'fb_h': 4, 'm_demo': 4})
+    >>> parse_practice_runs("fb=3,m_demo=2"), parse_practice_runs("4")["dagger"]
+    ({'fb': 3, 'm_demo': 2}, 4)
     """
     from ..config import VARIANTS
 
@@ -60,7 +60,7 @@ def parse_practice_runs(text: str) -> dict[str, int]:
     try:
         if "=" not in text:
             n = int(text)
-            out = {"fb": n, "fb_h": n, "m_demo": n}
+            out = {v: n for v in VARIANTS if v != "base"}
         else:
             out = {}
             for part in text.split(","):
@@ -228,7 +228,7 @@ def add_parser(subparsers: Any) -> None:
     add_experiment_args(p, default_seeds="5")
     p.add_argument("--out", default="out", metavar="DIR", help="where summary.json and the figures go (default out/)")
     p.add_argument("--variants", default="base,fb,fb_h,m_demo", metavar="V1,V2",
-                   help="policies to develop (default base,fb,fb_h,m_demo)")
+                   help="policies to develop (default base,fb,fb_h,m_demo; also dagger, hg_dagger)")
     p.add_argument("--practice-runs", type=parse_practice_runs, default={}, metavar="fb=60,...",
                    help="practice runs per variant (default fb=60,fb_h=59,m_demo=51, the source's counts)")
     p.set_defaults(func=run)
@@ -264,7 +264,7 @@ def run(args: argparse.Namespace) -> int:
     seconds = time.perf_counter() - t0
     print(format_table(summary))
     print(f"\nwrote {args.out}/summary.json, fig4_final_errors.png, fig5_intermediate_errors.png, "
-          f"fig6_dataset_growth.png")
+          f"fig6_dataset_growth.png, fig7_success_vs_effort.png")
     if not args.no_tensorboard:
         print(f"TensorBoard: tensorboard --logdir {args.logdir}  ({len(result.experiments)} runs)")
     n_s, n_v = len(config.seeds), len(variants)

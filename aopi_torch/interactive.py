@@ -1,0 +1,131 @@
+"""Beyond the source: DAgger and HG-DAgger in the same harness, and what each variant costs the teacher.
+
+**DAgger** (Ross, Gordon, Bagnell 2011, "A reduction of imitation learning and structured prediction to no-regret
+online learning"): at practice run ``r`` the robot executes, at every control step, the expert's action with
+probability ``β_r`` and the learner's otherwise; the expert then labels *every* visited state with its own
+action, and all those (observation, expert action) pairs join D (``Source.EXPERT_LABEL``). β follows the linear
+schedule of the ``imitation`` library's ``LinearBetaSchedule`` (``β = max(0, 1 − (r − 1) / rampdown)``,
+``rampdown = 15`` runs, its default): the first run is driven by the expert, from run 16 on by the learner alone.
+
+**HG-DAgger** (Kelly, Sidrane, Driggs-Campbell, Kochenderfer 2019, "HG-DAgger: Interactive imitation learning
+with human experts"): the learner drives; the teacher watches and *takes over* when the execution strays beyond
+a gate, and drives from there to the goal; only the takeover segments, as driven by the teacher (observation,
+the teacher's executed command), join D (``Source.TAKEOVER``). The gate (:data:`HG_GATE_M`): the robot's distance
+to the goal position has grown more than 0.5 m above the smallest distance it had reached — it overshot, turned
+away or wanders off (a 0.5 m margin, half the success radius, so that the small reversals of a balancing base do
+not trigger it). A teacher cannot take over after the robot has stopped (the execution is over).
+
+The expert of both is the scripted demonstrator's noise-free control law on the true pose
+(:meth:`~aopi_torch.teachers.Demonstrator.ideal_action`), which the scripted advisor also knows.
+
+**Teacher effort** (:class:`EffortModel`): every variant's counters per practice run — executions shown, advice
+given, points labelled, takeovers and takeover steps, demonstrations and demonstration steps, execution steps
+watched — and an estimated teacher time from them. The model's constants are estimates, not measurements
+(stated where they come from on each field); the counters are exact.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from tensordict import TensorDict
+
+__all__ = ["EFFORT_KEYS", "HG_GATE_M", "EffortModel", "expert_rollout", "linear_beta"]
+
+#: the takeover gate of HG-DAgger [m]: distance to the goal grown this far above its minimum so far
+HG_GATE_M = 0.5
+#: ``imitation.algorithms.dagger.LinearBetaSchedule``'s default ``rampdown_rounds``
+BETA_RAMPDOWN_RUNS = 15
+#: effort counters per experiment and practice run, in this order (``TrainResult.effort [E, R+1, K]``)
+EFFORT_KEYS = ("shown", "advice", "points_labelled", "takeovers", "takeover_steps", "demos", "demo_steps",
+               "watched_steps")
+
+
+def linear_beta(run: int, rampdown: int = BETA_RAMPDOWN_RUNS) -> float:
+    """DAgger's mixing probability at practice run ``run`` (1-based): ``max(0, 1 - (run - 1) / rampdown)``.
+
+    >>> [linear_beta(r) for r in (1, 2, 16, 40)]
+    [1.0, 0.9333333333333333, 0.0, 0.0]
+    """
+    return min(1.0, max(0.0, (rampdown - (run - 1)) / rampdown))
+
+
+@dataclass(frozen=True)
+class EffortModel:
+    """Estimated teacher time from the effort counters (seconds; estimates, each with its reason).
+
+    >>> EffortModel().seconds(torch.tensor([1, 2, 0, 0, 0, 0, 0, 30]), dt_s=1 / 30)
+    tensor(26.)
+    """
+
+    #: deciding about one execution shown at the page (watching its playback is counted separately):
+    #: a glance at the drawn path and the result line
+    decide_s: float = 5.0
+    #: one advice at the page: drag a segment, pick an operator and a parameter (what our page needs: three
+    #: pointer actions; a person reading the formulas the first times needs longer)
+    advice_s: float = 10.0
+    #: one takeover: noticing the robot stray and grabbing the joystick (human reaction to an unexpected event is
+    #: 1-2 s; Green 2000, "How long does it take to stop?")
+    takeover_s: float = 2.0
+    #: one demonstration's setup: place the robot, read the goal, start (the driving itself is counted in steps)
+    demo_setup_s: float = 10.0
+
+    def seconds(self, counts: torch.Tensor, *, dt_s: float) -> torch.Tensor:
+        """Teacher time for counters ``[..., K]`` (in :data:`EFFORT_KEYS` order): watched and demonstration steps
+        at the control period, plus the per-event constants."""
+        c = counts.to(torch.float64)
+        k = {name: c[..., i] for i, name in enumerate(EFFORT_KEYS)}
+        t = ((k["watched_steps"] + k["demo_steps"]) * dt_s + k["shown"] * self.decide_s
+             + k["advice"] * self.advice_s + k["takeovers"] * self.takeover_s + k["demos"] * self.demo_setup_s)
+        return t.to(torch.float32)
+
+
+def expert_rollout(
+    consts: Any,
+    learner: Any,
+    expert: Any,
+    goals: torch.Tensor,
+    *,
+    beta: torch.Tensor,
+    gate: torch.Tensor,
+    keys: torch.Tensor,
+    max_steps: int,
+) -> tuple[TensorDict, torch.Tensor, torch.Tensor]:
+    """Execute goals ``[E, B, 3]`` with the learner, the expert mixed in (DAgger) or taking over (HG-DAgger).
+
+    learner: ``observation [E, B, 3] -> action``; expert: ``(pose [E, B, 3], goal) -> action`` on the true pose;
+    beta: ``[E]`` probability that the expert's action is executed at a step (DAgger; 0 for HG-DAgger);
+    gate: ``[E]`` bool, whether the teacher takes over past :data:`HG_GATE_M` (HG-DAgger); keys: ``[E]`` counter-noise
+    keys (the robot's noise and the β coin, per experiment). Returns ``(rollout [E, B, T], expert_action
+    [E, B, T, 2]`` — the expert's action at every visited state — ``, expert_drove [E, B, T])`` (bool: the step
+    executed the expert's action).
+    """
+    from .envs.noise import CounterNoise
+    from .envs.rollout import rollout_from_state
+
+    E, B = goals.shape[:2]
+    coin = CounterNoise(keys).derive(11)
+    expert_acts: list[torch.Tensor] = []
+    drove: list[torch.Tensor] = []
+    mem = {"best": torch.full((E, B), float("inf")), "taken": torch.zeros(E, B, dtype=torch.bool)}
+
+    def act(obs: torch.Tensor, state: Any, t: int) -> torch.Tensor:
+        with torch.no_grad():
+            mine = learner(obs)
+        pose = state.pose
+        ea = expert(pose, goals)
+        dist = torch.linalg.vector_norm(goals[..., :2] - pose[..., :2], dim=-1)
+        mem["best"] = torch.minimum(mem["best"], dist)
+        mem["taken"] = mem["taken"] | (gate[:, None] & (dist > mem["best"] + HG_GATE_M))
+        use = mem["taken"] | (coin.uniform(t, (E, B))[..., 0].to(torch.float32) < beta[:, None])
+        expert_acts.append(ea.clone())
+        drove.append(use.clone())
+        return torch.where(use[..., None], ea, mine)
+
+    ro = rollout_from_state(act, goals, params=consts, max_steps=max_steps, noise=CounterNoise(keys))
+    T = ro.batch_size[-1]
+    ea = torch.stack(expert_acts[:T], dim=2)  # [E, B, T, 2]
+    used = torch.stack(drove[:T], dim=2) & ro["valid"].to(torch.bool)
+    return ro, ea, used
