@@ -316,7 +316,8 @@ def test_reproduce_writes_summary_schema_and_figures(tmp_path):
         assert set(effort) == {"shown", "advice", "points_labelled", "takeovers", "takeover_steps", "demos",
                                "demo_steps", "watched_steps", "teacher_time_s"}
         assert all(set(stat) == {"mean", "ci95", "per_seed"} for stat in effort.values())
-        assert effort["demos"]["per_seed"] == [3.0, 3.0]  # every policy paid for the 3 demonstrations
+        # every policy paid for the 3 demonstrations; M-Demo for one per practice run, FB-H for its first run
+        assert effort["demos"]["per_seed"] == [3.0 + {"m_demo": 2, "fb_h": 1}.get(name, 0)] * 2
     assert [(c["a"], c["b"]) for c in on_disk["paired"]] == [("fb", "m_demo")]
     for fig in ("fig4_final_errors.png", "fig5_intermediate_errors.png", "fig6_dataset_growth.png",
                 "fig7_success_vs_effort.png"):
