@@ -16,7 +16,9 @@ regressor from ``config.regressor`` (a registry name) or from a factory the call
 from __future__ import annotations
 
 import json
-from collections.abc import Callable
+import os
+import shutil
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -42,23 +44,46 @@ _RUN_FILES = ("config.json", "experiments.json", "dataset", "regressor.pt")
 _CHECKED = ("config.json", "experiments.json", "regressor.pt", "regressor.json", "dataset/manifest.json")
 
 
+_POLICY_ENTRIES = frozenset({*_CHECKED, "dataset", "summary.json", _MANIFEST})
+
+
+def _carried(out: Path) -> list[Path]:
+    """The entries of an existing ``out`` that are not the policy's own files (a session's records beside
+    the policy, e.g. ``aopi teach``'s advice log): regular files, carried into the new folder."""
+    return sorted(p for p in out.iterdir() if p.name not in _POLICY_ENTRIES)
+
+
 def check_policy_target(out_dir: str | Path, *, what: str = "out_dir") -> None:
-    """Refuse (one-line ``ValueError``) an output folder that :func:`save_result` must not replace: a file,
-    or a non-empty folder that is not a saved policy (``--out .`` must never swap a user's folder away)."""
+    """Refuse (one-line ``ValueError``) an output folder that :func:`save_result` must not replace: a file, or
+    a folder holding sub-folders that are not the policy's (``--out .`` must never swap a project away).
+    Regular files beside a policy (a session's logs) are kept: :func:`save_result` carries them over."""
     out = Path(out_dir)
     if not out.exists():
         return
     if not out.is_dir():
         raise ValueError(f"{what} {out}: exists and is not a folder")
-    if any(out.iterdir()) and not ((out / _MANIFEST).is_file() or (out / "config.json").is_file()
-                                   and (out / "regressor.pt").exists()):
-        raise ValueError(f"{what} {out}: a non-empty folder that is not a saved policy; choose a new folder")
+    odd = [p.name for p in _carried(out) if p.is_symlink() or not p.is_file()]
+    if odd:
+        raise ValueError(f"{what} {out}: holds {', '.join(odd[:3])}{', ...' if len(odd) > 3 else ''}, which is not "
+                         "a policy's; choose a new folder")
 
 
-def save_result(result: TrainResult, out_dir: str | Path, *, summary: dict[str, Any] | None = None) -> Path:
+def _link_or_copy(src: Path, dst: Path) -> None:
+    try:
+        os.link(src, dst)  # the same bytes, no copy; the old folder keeps its own name for them until the swap
+    except OSError:
+        shutil.copy2(src, dst)
+
+
+def save_result(result: TrainResult, out_dir: str | Path, *, summary: dict[str, Any] | None = None,
+                extra: Mapping[str, str | Path] | None = None) -> Path:
     """Write what ``aopi eval`` needs, no pickled objects: ``config.json``, ``experiments.json``,
     ``dataset/`` (Dataset memmap + manifest), ``regressor.pt`` (the regressor's ``state_dict``),
     ``regressor.json``, ``summary.json`` (when ``summary`` is given) and the manifest ``policy.json``.
+
+    extra: files to put in the folder as well, ``{name: source}`` (e.g. a session record written beside it
+    while the run worked), listed in the manifest. Other regular files already in ``out_dir`` (a session's
+    logs) are carried into the new folder.
 
     The folder is built beside ``out_dir`` and swapped in at the end: a failure leaves an earlier policy
     there whole. :func:`load_policy` rebuilds the regressor from ``config.regressor`` (a registry name); a
@@ -66,6 +91,7 @@ def save_result(result: TrainResult, out_dir: str | Path, *, summary: dict[str, 
     """
     out = Path(out_dir)
     check_policy_target(out)
+    extra = {name: Path(src) for name, src in (extra or {}).items() if Path(src).is_file()}
     with atomic_folder(out) as tmp:
         result.config.save(tmp / "config.json")
         atomic_write(tmp / "experiments.json", json.dumps(
@@ -79,6 +105,13 @@ def save_result(result: TrainResult, out_dir: str | Path, *, summary: dict[str, 
         if summary is not None:
             atomic_write(tmp / "summary.json", json.dumps(summary, indent=2) + "\n")
             files["summary.json"] = sha256_file(tmp / "summary.json")
+        for name, src in extra.items():
+            shutil.copy2(src, tmp / name)
+            files[name] = sha256_file(tmp / name)
+        if out.is_dir():
+            for p in _carried(out):
+                if p.name not in extra:
+                    _link_or_copy(p, tmp / p.name)
         atomic_write(tmp / _MANIFEST, json.dumps({"format": POLICY_FORMAT, "version": POLICY_VERSION,
                                                   "files": files}, indent=1) + "\n")
     return out

@@ -252,11 +252,22 @@ def test_save_result_failing_at_any_write_keeps_the_earlier_policy(trained, tmp_
 
 
 def test_save_result_refuses_to_swap_away_a_folder_that_is_not_a_policy(tmp_path, capsys):
-    (tmp_path / "mine").mkdir()
-    (tmp_path / "mine" / "thesis.tex").write_text("years of work")
+    (tmp_path / "mine" / "chapters").mkdir(parents=True)
+    (tmp_path / "mine" / "chapters" / "thesis.tex").write_text("years of work")
+    before = folder_digest(tmp_path / "mine")
     code, err = cli(["train", "--variant", "base", "--out", tmp_path / "mine", *SMALL], capsys)
-    one_line_error(code, err, "a non-empty folder that is not a saved policy")
-    assert (tmp_path / "mine" / "thesis.tex").read_text() == "years of work"
+    one_line_error(code, err, "holds chapters, which is not a policy's; choose a new folder")
+    assert folder_digest(tmp_path / "mine") == before
+
+
+def test_files_beside_a_policy_are_kept_when_it_is_replaced(trained, tmp_path, capsys):
+    d = _copy(trained / "policy", tmp_path / "policy")
+    (d / "notes.txt").write_text("what I tried")  # e.g. `aopi teach`'s advice log and demonstrations
+    code, err = cli(["train", "--variant", "base", "--out", d, *SMALL], capsys)
+    assert code == 0, err
+    assert (d / "notes.txt").read_text() == "what I tried"
+    assert load_policy(d).config.variants == ["base"] and (d / "session.jsonl").is_file()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["policy"]  # the staged session went into the folder
 
 
 # --------------------------------------------------------------------- row 5: outputs that cannot be written

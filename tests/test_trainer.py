@@ -310,8 +310,17 @@ def test_reproduce_writes_summary_schema_and_figures(tmp_path):
         runs = [c["run"] for c in p["curve"]]
         assert runs == ([0] if name == "base" else [0, 2])
         assert p["curve"][-1]["success_rate"] == pytest.approx(p["success_rate"]["mean"])
-        assert set(p["curve"][0]) == {"run", "success_rate", "pos_error_m", "heading_error_rad", "dataset_size"}
-    for fig in ("fig4_final_errors.png", "fig5_intermediate_errors.png", "fig6_dataset_growth.png"):
+        assert set(p["curve"][0]) == {"run", "success_rate", "pos_error_m", "heading_error_rad", "dataset_size",
+                                      "teacher_time_s"}
+        effort = p["teacher_effort"]
+        assert set(effort) == {"shown", "advice", "points_labelled", "takeovers", "takeover_steps", "demos",
+                               "demo_steps", "watched_steps", "teacher_time_s"}
+        assert all(set(stat) == {"mean", "ci95", "per_seed"} for stat in effort.values())
+        # every policy paid for the 3 demonstrations; M-Demo for one per practice run, FB-H for its first run
+        assert effort["demos"]["per_seed"] == [3.0 + {"m_demo": 2, "fb_h": 1}.get(name, 0)] * 2
+    assert [(c["a"], c["b"]) for c in on_disk["paired"]] == [("fb", "m_demo")]
+    for fig in ("fig4_final_errors.png", "fig5_intermediate_errors.png", "fig6_dataset_growth.png",
+                "fig7_success_vs_effort.png"):
         assert (tmp_path / fig).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
@@ -388,3 +397,47 @@ def test_reproduction_improvement_policies_beat_base_and_feedback_datasets_stay_
     # feedback and more demonstration both cut the position error to a fraction of Base's
     for v in ("fb", "fb_h", "m_demo"):
         assert mean("pos_error_m", v) < 0.5 * mean("pos_error_m", "base")
+
+
+def test_scores_are_of_the_true_final_pose_not_the_odometry(small_run):
+    """The test set is scored on where the robot really ended (true pose), which its drifting odometry does not
+    know: recompute the final evaluation's rollout from public pieces and compare, error by error."""
+    from aopi_torch.envs import SegwayEnv, final_pose, rollout
+    from aopi_torch.envs.noise import CounterNoise, mix_key
+    from aopi_torch.experiments import make_goal_sets
+    from aopi_torch.metrics import final_errors
+
+    cfg, res = small_run.config, small_run
+    sets = make_goal_sets(cfg.seeds, num_demos=cfg.num_demos, num_practice=max(cfg.max_runs, 1),
+                          num_test=cfg.num_test_goals, goal_bounds=cfg.goal_bounds)
+    seed_of = torch.tensor([cfg.seeds.index(s) for _, s in res.experiments])
+    goals = sets.test[seed_of]
+    keys = torch.tensor([mix_key(s, 3, int(n)) for (_, s), n in zip(res.experiments, res.practice_runs.tolist())])
+    env = SegwayEnv(batch_size=list(goals.shape[:2]), max_steps=cfg.max_steps)
+    with torch.no_grad():
+        ro = rollout(env, res.regressor.predict, goals, max_steps=cfg.max_steps, noise=CounterNoise(keys))
+    true = final_errors(final_pose(ro), goals)
+    valid = ro["valid"]
+    last = (valid.sum(-1) - 1).clamp_min(0)
+    odom_end = ro["next", "odom"].gather(-2, last[..., None, None].expand(*last.shape, 1, 3)).squeeze(-2)
+    believed = final_errors(odom_end, goals)
+    assert not torch.allclose(true.pos_error_m, believed.pos_error_m, atol=1e-3)  # the odometry has drifted
+    assert torch.allclose(res.final["pos_error_m"], true.pos_error_m.mean(-1), atol=1e-6)
+    assert torch.allclose(res.final["heading_error_rad"], true.heading_error_rad.mean(-1), atol=1e-6)
+    assert torch.equal(res.final["success_rate"], true.success.float().mean(-1))
+
+
+def test_the_policy_is_re_derived_from_the_final_dataset(small_run):
+    """After the last corrections the regressor is refitted (Algorithm 1, line 19): the trainer's final policy
+    predicts exactly what a fresh fit on the final D predicts (knn: no warm start, so exactly), and not what the
+    demonstrations alone give."""
+    from aopi_torch.regressors import make
+
+    res = small_run
+    q = torch.rand(res.dataset.num_experiments, 64, 3) * torch.tensor([20.0, 6.0, 6.0]) - torch.tensor([0, 3.0, 3.0])
+    fresh = make("knn")
+    fresh.fit(res.dataset)
+    assert torch.equal(res.regressor.predict(q), fresh.predict(q))
+    mask = res.dataset.mask()
+    later = (res.dataset.data["run"][:, : mask.shape[1]] > 0) & mask
+    assert bool(later.any())  # corrections and demonstrations were added after run 0

@@ -64,8 +64,8 @@ def parse_seeds(text: str) -> list[int]:
 def parse_practice_runs(text: str) -> dict[str, int]:
     """``"fb=60,fb_h=59,m_demo=51"`` → dict; one bare number sets every improvement variant.
 
-    >>> parse_practice_runs("fb=3,m_demo=2"), parse_practice_runs("4")
-    ({'fb': 3, 'm_demo': 2}, {'fb': 4, 'fb_h': 4, 'm_demo': 4})
+    >>> parse_practice_runs("fb=3,m_demo=2"), parse_practice_runs("4")["dagger"]
+    ({'fb': 3, 'm_demo': 2}, 4)
     """
     from ..config import VARIANTS
 
@@ -73,7 +73,7 @@ def parse_practice_runs(text: str) -> dict[str, int]:
     try:
         if "=" not in text:
             n = int(text)
-            out = {"fb": n, "fb_h": n, "m_demo": n}
+            out = {v: n for v in VARIANTS if v != "base"}
         else:
             out = {}
             for part in text.split(","):
@@ -120,10 +120,12 @@ def parse_goal_bounds(text: str) -> list[list[float]] | None:
     return [v[0:2], v[2:4], v[4:6]]
 
 
-def add_experiment_args(p: argparse.ArgumentParser, *, default_seeds: str) -> None:
-    """Options shared by ``reproduce`` and ``train``."""
-    p.add_argument("--seeds", type=parse_seeds, default=parse_seeds(default_seeds), metavar="N|S1,S2,...",
-                   help=f"number of seeds (0..N-1) or a comma-separated list (default {default_seeds})")
+def add_experiment_args(p: argparse.ArgumentParser, *, default_seeds: str | None) -> None:
+    """Options shared by ``reproduce``, ``train`` and ``teach`` (``default_seeds=None``: no ``--seeds``; the
+    caller adds its own seed option)."""
+    if default_seeds is not None:
+        p.add_argument("--seeds", type=parse_seeds, default=parse_seeds(default_seeds), metavar="N|S1,S2,...",
+                       help=f"number of seeds (0..N-1) or a comma-separated list (default {default_seeds})")
     p.add_argument("--regressor", default="kernel", metavar="NAME",
                    help="policy derivation by registry name: kernel (default; eq. 1 with LOOCV-tuned Σ⁻¹), "
                    "knn, mlp, or one you registered")
@@ -240,7 +242,7 @@ def add_parser(subparsers: Any) -> None:
     add_experiment_args(p, default_seeds="5")
     p.add_argument("--out", default="out", metavar="DIR", help="where summary.json and the figures go (default out/)")
     p.add_argument("--variants", default="base,fb,fb_h,m_demo", metavar="V1,V2",
-                   help="policies to develop (default base,fb,fb_h,m_demo)")
+                   help="policies to develop (default base,fb,fb_h,m_demo; also dagger, hg_dagger)")
     p.add_argument("--practice-runs", type=parse_practice_runs, default={}, metavar="fb=60,...",
                    help="practice runs per variant (default fb=60,fb_h=59,m_demo=51, the source's counts)")
     p.set_defaults(func=run)
@@ -283,7 +285,7 @@ def run(args: argparse.Namespace) -> int:
     seconds = time.perf_counter() - t0
     print(format_table(summary))
     print(f"\nwrote {args.out}/summary.json, fig4_final_errors.png, fig5_intermediate_errors.png, "
-          f"fig6_dataset_growth.png")
+          f"fig6_dataset_growth.png, fig7_success_vs_effort.png")
     if not args.no_tensorboard:
         print(f"TensorBoard: tensorboard --logdir {args.logdir}  ({len(result.experiments)} runs)")
     n_s, n_v = len(config.seeds), len(variants)
