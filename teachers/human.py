@@ -365,6 +365,8 @@ class HumanTeacher:
                                              "param": self.operators[o].param_name(p), "start": s, "stop": t}
                                             for o, p, s, t in items]})
         if not rows:
+            if self.log is not None:  # the log records the run's end also when nothing was advised
+                self.log.write(rollout, empty_advice(), run=run)
             return empty_advice()
         cols = list(zip(*rows))
         advice = make_advice(exp=list(cols[0]), goal_idx=list(cols[1]), operator=list(cols[2]),

@@ -53,8 +53,8 @@ class RecordedTeacher:
         if self.path is not None:
             log = load_advice_log(self.path)
             self._version = log.version
-            if not log.records and not log.ends:
-                raise ValueError(f"{self.path}: the log holds no practice run (header only)")
+            if log.version < 2 and not log.records:  # version 2 says where it ends: advise() refuses then
+                raise ValueError(f"{self.path}: the log holds no advice (header only)")
             for line, rec in zip(log.lines, log.records):
                 self._by_run.setdefault(rec["run"], []).append((line, rec))
             self._ends = dict(log.ends)

@@ -172,11 +172,12 @@ def test_train_out_over_an_earlier_policy_with_the_disk_full_keeps_it(trained, t
     proc = run_limited(["train", "--variant", "fb", "--practice-runs", "1", "--out", d, *SMALL],
                        max_file_bytes=limit, cwd=tmp_path)
     err = [ln for ln in proc.stderr.splitlines() if ln.strip()]
-    assert proc.returncode == 2 and len(err) == 1 and "aopi train: error: saving the policy failed" in err[0], \
-        proc.stderr
-    assert "earlier policy" in err[0] and "intact" in err[0]
+    assert proc.returncode == 2 and len(err) == 1 and err[0].startswith("aopi train: error: "), proc.stderr
+    assert ("saving the policy failed" in err[0] or "writing failed during the run" in err[0]) \
+        and "earlier policy" in err[0] and "intact" in err[0], err[0]
     assert folder_digest(d) == before
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["policy"]  # no half-written folder left beside it
+    beside = sorted(p.name for p in tmp_path.iterdir())
+    assert beside in (["policy"], [".policy.session.jsonl", "policy"]), beside  # no half-written folder
     load_policy(d)
 
 
@@ -394,7 +395,8 @@ def _edit_last_record(text, key, value):
 LOG_CASES = {
     "last start edited": (lambda t: _edit_last_record(t, "start", json.loads(t[_advice_lines(t)[-1]])["start"] + 1),
                           "the record fails its check"),
-    "header only": (lambda t: t[:1], "holds no practice run (header only)"),
+    "header only": (lambda t: t[:1], "the log holds no complete practice run, but the run asks for advice on "
+                                     "practice run 1"),
     "float start": (lambda t: _edit_last_record(t, "start", 3.0), "start must be an integer >= 0, got 3.0"),
     "string run": (lambda t: _edit_last_record(t, "run", "2"), "run must be an integer >= 0, got '2'"),
     "a run that does not exist": (lambda t: [*t, _signed({**json.loads(t[_advice_lines(t)[-1]]), "run": 9}),
@@ -627,7 +629,7 @@ def test_every_option_default_shown_in_help_parses():
             m = re.search(r"\(default ([^;)]*)", a.help or "")
             if a.type is None or m is None:
                 continue
-            shown = m.group(1).split(", ")[0].strip()
+            shown = re.split(r"[,:]?\s", m.group(1).strip())[0]  # "1, the source's" -> "1"; "0: a free one" -> "0"
             a.type(shown)  # raises for a default its own parser refuses
             checked.append((name, a.dest, shown))
     assert len(checked) >= 12, checked

@@ -212,6 +212,7 @@ def test_a_person_teaches_through_the_page(browser, tmp_path):
 
     # the advice log holds exactly the one advice
     records = [json.loads(line) for line in (out / "advice.jsonl").read_text().splitlines()[1:]]
+    records = [r for r in records if "end" not in r]  # each advised run ends with a {"end": true} line
     assert [(r["run"], r["operator_name"], r["param_name"], r["start"], r["stop"]) for r in records] == [
         (1, OP, "inc", start, stop)]
 

@@ -55,7 +55,8 @@ def test_ctrl_c_keeps_the_logs_and_resume_continues(tmp_path):
         assert "--resume" in "".join(teach.err)
     finally:
         teach.kill()
-    logged = [json.loads(line)["run"] for line in (out / "advice.jsonl").read_text().splitlines()[1:]]
+    logged = [json.loads(line)["run"] for line in (out / "advice.jsonl").read_text().splitlines()[1:]
+              if "end" not in json.loads(line)]  # advice lines, not the runs' ends
     assert logged == [1, 2]  # flushed per record
 
     # without --resume the folder is not overwritten

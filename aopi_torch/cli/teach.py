@@ -8,7 +8,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-from .reproduce import add_experiment_args, checkpoint_kwargs, config_from_args, progress_callback
+from ._checks import count
+from .reproduce import MAX_GOALS, MAX_PRACTICE_RUNS, add_experiment_args, checkpoint_kwargs, config_from_args, progress_callback
 
 __all__ = ["add_parser", "open_browser"]
 
@@ -72,9 +73,9 @@ def add_parser(subparsers: Any) -> None:
     p.add_argument("--variant", default="fb", choices=["fb", "fb_h", "m_demo"],
                    help="the policy to develop (section 3.1.2; default fb)")
     p.add_argument("--seed", type=_seed, default=0, metavar="S", help="the experiment's seed (default 0)")
-    p.add_argument("--practice-runs", type=_count, default=None, metavar="K",
-                   help="practice runs (default 60 fb, 59 fb_h, 51 m_demo)")
-    p.add_argument("--human-demos", type=_count, default=0, metavar="N",
+    p.add_argument("--practice-runs", type=count("--practice-runs", lo=0, hi=MAX_PRACTICE_RUNS), default=None,
+                   metavar="K", help="practice runs (default: 60 for fb, 59 for fb_h, 51 for m_demo)")
+    p.add_argument("--human-demos", type=count("--human-demos", lo=0, hi=MAX_GOALS), default=0, metavar="N",
                    help="the first N demonstrations of the demonstration phase are teleoperated on the page, the "
                    "rest scripted (default 0)")
     add_experiment_args(p, default_seeds=None)

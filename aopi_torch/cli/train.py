@@ -113,8 +113,10 @@ def run(args: argparse.Namespace) -> int:
                              path_figures=not args.no_path_figures).run(**ckpt)
     except ValueError as err:  # e.g. a recorded log that does not match these executions, another config
         return fail(str(err))
-    except OSError as err:  # e.g. the disk filled up while a checkpoint was written: the previous one is whole
-        return fail(f"writing failed ({err.strerror or err}: {err.filename}); earlier checkpoints are intact")
+    except OSError as err:  # e.g. the disk filled up while a checkpoint or a log was written
+        where = f": {err.filename}" if err.filename else ""
+        return fail(f"writing failed during the run ({err.strerror or err}{where}); the files written before "
+                    f"(checkpoints, an earlier policy in {args.out}) are intact")
     finally:
         close()
     summary = build_summary(result)
