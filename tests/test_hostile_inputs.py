@@ -291,15 +291,15 @@ def no_computation(monkeypatch):
     monkeypatch.setattr(Trainer, "run", run)
 
 
-@pytest.mark.parametrize("command", ["reproduce", "train"])
-@pytest.mark.parametrize("option", ["--out", "--checkpoint", "--logdir", "--record-advice"])
-@pytest.mark.parametrize("where", ["existing file", "unwritable", "/dev/null", "existing folder"])
+OUTPUT_CASES = [(c, o, w) for c in ("reproduce", "train") for o in ("--out", "--checkpoint", "--logdir", "--record-advice")
+                for w in ("existing file", "unwritable", "/dev/null", "existing folder")
+                if not (o == "--record-advice" and c == "reproduce")  # reproduce has no --record-advice
+                and not (w == "existing folder" and o != "--record-advice")]  # a folder is what those want
+
+
+@pytest.mark.parametrize(("command", "option", "where"), OUTPUT_CASES)
 def test_outputs_that_cannot_be_written_are_refused_before_the_run(tmp_path, capsys, no_computation, command,
                                                                  option, where):
-    if option == "--record-advice" and command == "reproduce":
-        pytest.skip("reproduce has no --record-advice")
-    if where == "existing folder" and option != "--record-advice":
-        pytest.skip("a folder is what these options want")
     target = {"existing file": tmp_path / "f", "unwritable": _unwritable(tmp_path), "/dev/null": Path("/dev/null"),
               "existing folder": tmp_path}[where]
     if where == "existing file":
