@@ -26,6 +26,7 @@ from typing import Any
 import torch
 from tensordict import TensorDict
 
+from aopi_torch.io import atomic_write
 from aopi_torch.metrics import final_errors
 
 __all__ = ["SESSION_FORMAT", "RecordingTeacher", "SessionLog", "execution_record", "read_session"]
@@ -71,8 +72,9 @@ class SessionLog:
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        if not self.path.exists() or self.path.stat().st_size == 0:
-            self._append({"format": SESSION_FORMAT, "version": SESSION_VERSION})
+        if not self.path.exists() or self.path.stat().st_size == 0:  # the header appears whole
+            atomic_write(self.path, json.dumps({"format": SESSION_FORMAT, "version": SESSION_VERSION},
+                                               separators=(",", ":")) + "\n")
         else:
             _check_header(self.path)
 

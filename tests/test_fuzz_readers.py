@@ -403,3 +403,29 @@ def test_checkpoint_restore_of_mutated_files(saved_checkpoint, which, ops):
         except ValueError as err:
             assert "\n" not in str(err)
     _restore(root, files, changed)
+
+
+# ------------------------------------------------------------------------------ session records (review)
+@pytest.fixture(scope="module")
+def saved_session(tmp_path_factory):
+    from test_f3mrp import synthetic_rollout
+    from test_teachers import advisor
+
+    from aopi_torch.teachers.session import RecordingTeacher, SessionLog
+
+    root = tmp_path_factory.mktemp("session")
+    teacher = RecordingTeacher(advisor(), SessionLog(root / "valid.jsonl"))
+    for run, seed in enumerate((1, 2), start=1):
+        teacher.advise(synthetic_rollout(E=1, B=2, T=12, seed=seed), run=run)
+    return root, (root / "valid.jsonl").read_bytes()
+
+
+@FUZZ
+@given(ops=edits)
+def test_session_reader_of_mutated_bytes(saved_session, ops):
+    from aopi_torch.teachers.session import read_session
+
+    root, valid = saved_session
+    p = root / "case.jsonl"
+    p.write_bytes(mutate(valid, ops))
+    refused_in_one_line(read_session, p)
