@@ -106,7 +106,10 @@ def expert_rollout(
     from .envs.rollout import rollout_from_state
 
     E, B = goals.shape[:2]
-    coin = CounterNoise(keys).derive(11)
+    # the β coin of every step, drawn once per rollout (one counter-noise call, not one per step); skipped when
+    # no experiment mixes (β ∈ {0, 1})
+    mixing = bool(((beta > 0) & (beta < 1)).any())
+    coins = CounterNoise(keys).derive(11).uniform(0, (E, B, max_steps))[..., 0].to(torch.float32) if mixing else None
     expert_acts: list[torch.Tensor] = []
     drove: list[torch.Tensor] = []
     mem = {"best": torch.full((E, B), float("inf")), "taken": torch.zeros(E, B, dtype=torch.bool)}
@@ -119,7 +122,8 @@ def expert_rollout(
         dist = torch.linalg.vector_norm(goals[..., :2] - pose[..., :2], dim=-1)
         mem["best"] = torch.minimum(mem["best"], dist)
         mem["taken"] = mem["taken"] | (gate[:, None] & (dist > mem["best"] + HG_GATE_M))
-        use = mem["taken"] | (coin.uniform(t, (E, B))[..., 0].to(torch.float32) < beta[:, None])
+        expert_turn = (coins[..., t] < beta[:, None]) if coins is not None else (beta[:, None] >= 1).expand(E, B)
+        use = mem["taken"] | expert_turn
         expert_acts.append(ea.clone())
         drove.append(use.clone())
         return torch.where(use[..., None], ea, mine)
