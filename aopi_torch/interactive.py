@@ -92,6 +92,7 @@ def expert_rollout(
     gate: torch.Tensor,
     keys: torch.Tensor,
     max_steps: int,
+    supervisor: Any = None,
 ) -> tuple[TensorDict, torch.Tensor, torch.Tensor]:
     """Execute goals ``[E, B, 3]`` with the learner, the expert mixed in (DAgger) or taking over (HG-DAgger).
 
@@ -101,6 +102,11 @@ def expert_rollout(
     keys (the robot's noise and the β coin, per experiment). Returns ``(rollout [E, B, T], expert_action
     [E, B, T, 2]`` — the expert's action at every visited state — ``, expert_drove [E, B, T])`` (bool: the step
     executed the expert's action).
+
+    supervisor: a person supervising live instead of the gate (HG-DAgger on the F3MRP page): every step
+    ``supervisor.supervise(t, pose [E, B, 3], goals, learner_action) -> (takeover [E, B] bool, command [E, B, 2])``
+    (it paces the steps at wall-clock time); a takeover lasts to the end of the execution and ``command`` is the
+    expert's action from then on.
     """
     from .envs.noise import CounterNoise
     from .envs.rollout import rollout_from_state
@@ -118,10 +124,14 @@ def expert_rollout(
         with torch.no_grad():
             mine = learner(obs)
         pose = state.pose
-        ea = expert(pose, goals)
-        dist = torch.linalg.vector_norm(goals[..., :2] - pose[..., :2], dim=-1)
-        mem["best"] = torch.minimum(mem["best"], dist)
-        mem["taken"] = mem["taken"] | (gate[:, None] & (dist > mem["best"] + HG_GATE_M))
+        if supervisor is not None:
+            wants, ea = supervisor.supervise(t, pose, goals, mine)
+            mem["taken"] = mem["taken"] | (gate[:, None] & wants)
+        else:
+            ea = expert(pose, goals)
+            dist = torch.linalg.vector_norm(goals[..., :2] - pose[..., :2], dim=-1)
+            mem["best"] = torch.minimum(mem["best"], dist)
+            mem["taken"] = mem["taken"] | (gate[:, None] & (dist > mem["best"] + HG_GATE_M))
         expert_turn = (coins[..., t] < beta[:, None]) if coins is not None else (beta[:, None] >= 1).expand(E, B)
         use = mem["taken"] | expert_turn
         expert_acts.append(ea.clone())

@@ -165,6 +165,8 @@ class Trainer:
         path_figures: log a ground-path figure of the test set per experiment at each evaluation.
         expert: DAgger's and HG-DAgger's expert, with ``ideal_action(pose [..., 3], goal) -> action``
             (default: the scripted demonstrator's noise-free control law).
+        supervisor: a live HG-DAgger teacher (e.g. :class:`~aopi_torch.teachers.HumanTeacher`) with
+            ``supervise(t, pose, goal, learner_action) -> (takeover, command)``, instead of the expert and its gate.
 
     >>> cfg = TrainConfig(seeds=[0], variants=["base", "fb"], practice_runs={"fb": 2}, num_demos=2,
     ...                   num_test_goals=3, eval_every=1, regressor="knn", max_steps=90)
@@ -186,8 +188,10 @@ class Trainer:
         path_figures: bool = True,
         operators: Sequence[Any] | None = None,
         expert: Any = None,
+        supervisor: Any = None,
     ) -> None:
         self.config = config
+        self.supervisor = supervisor
         self.experiments = [(v, s) for v in config.variants for s in config.seeds]
         E, S = len(self.experiments), len(config.seeds)
         self.E, self.S = E, S
@@ -357,6 +361,7 @@ class Trainer:
         ro, expert_act, drove = expert_rollout(
             env.consts, learner, self.expert.ideal_action, goals, beta=beta, gate=~dagger,
             keys=self._keys(_STREAM_PRACTICE, run)[sub], max_steps=self.config.max_steps or env.max_steps,
+            supervisor=None if bool(dagger.any()) else self.supervisor,
         )
         valid = ro["valid"].to(torch.bool)
         label = torch.clamp(expert_act, env.consts.act_low, env.consts.act_high)

@@ -168,6 +168,9 @@ class HumanTeacher:
         self._cmd = (0.0, 0.0, 0.0)  # v, ω, monotonic time received
         self._calls = 0  # demonstrate() calls so far (the first is the demonstration phase)
         self._closing = False
+        self._live: dict[str, Any] | None = None  # a practice execution supervised live (HG-DAgger)
+        self._live_t0 = 0.0
+        self._lives = 0
 
     # ------------------------------------------------------------------ state for a checkpoint
     def rng_state(self) -> dict[str, Any]:
@@ -203,10 +206,15 @@ class HumanTeacher:
         self._cond.notify_all()
 
     def set_status(self, **status: Any) -> None:
-        """Update the panel (run, runs, success_rate, dataset_size, message, ...)."""
+        """Update the panel (run, runs, success_rate, dataset_size, message, ...); a round's status also ends
+        the live supervision of its execution (HG-DAgger)."""
         with self._cond:
             self._status.update(status)
-            self._changed()
+            if self._phase == "live":
+                self._end_live()
+                self._changed("working")
+            else:
+                self._changed()
 
     def finish(self, message: str = "finished") -> None:
         """The session is over: the page says so."""
@@ -230,6 +238,8 @@ class HumanTeacher:
                                                          "experiment")}
             elif self._phase == "demo" and self._demo is not None:
                 pending = {k: self._demo[k] for k in ("id", "run", "index", "count", "goal")}
+            elif self._phase == "live" and self._live is not None:
+                pending = {k: self._live[k] for k in ("id", "run", "goal", "taken")}
             return {"phase": self._phase, "version": self._version, "status": dict(self._status),
                     "pending": pending}
 
@@ -306,6 +316,9 @@ class HumanTeacher:
                 raise Refused(400, f"{key} must be a finite number, got {x!r}"[:200])
             vals.append(float(x))
         with self._cond:
+            if self._phase == "live" and self._live is not None:
+                self._cmd = (vals[0], vals[1], time.monotonic())
+                return {"step": len(self._live["samples"])}
             if self._phase != "demo" or self._demo is None:
                 raise Refused(409, f"no demonstration is running (phase {self._phase})")
             self._cmd = (vals[0], vals[1], time.monotonic())
@@ -329,6 +342,85 @@ class HumanTeacher:
                 raise Refused(409, f"no demonstration is running (phase {self._phase})")
             self._demo["done"] = True
             return {"steps": len(self._demo["samples"])}
+
+    def live_state(self, since: int = 0) -> dict[str, Any]:
+        """The execution supervised live: goal, start, samples ``[t_s, x, y, θ, v, ω]`` (the command executed)
+        from ``since`` on, and whether the person has taken over (and at which step)."""
+        with self._cond:
+            if self._live is None:
+                raise Refused(409, f"no execution is being supervised (phase {self._phase})")
+            d = self._live
+            since = max(0, int(since))
+            return {"id": d["id"], "run": d["run"], "goal": d["goal"], "start": d["start"], "taken": d["taken"],
+                    "taken_at": d["taken_at"], "n": len(d["samples"]), "since": since,
+                    "samples": d["samples"][since:], "running": self._phase == "live"}
+
+    def take_over(self) -> dict[str, Any]:
+        """The person takes over the execution supervised live (HG-DAgger): from the next step on the robot
+        follows their commands, to the end of the execution."""
+        with self._cond:
+            if self._phase != "live" or self._live is None:
+                raise Refused(409, f"no execution is being supervised (phase {self._phase})")
+            if not self._live["taken"]:
+                self._live["taken"] = True
+                self._live["taken_at"] = len(self._live["samples"])
+                self._cmd = (0.0, 0.0, time.monotonic())
+                self._changed()
+            return {"taken_at": self._live["taken_at"]}
+
+    def supervise(self, t: int, pose: torch.Tensor, goal: torch.Tensor,
+                  learner_action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """HG-DAgger with a person: called by the rollout at every step of a practice execution (``pose [E, B,
+        3]`` true); paces it at 30 Hz of wall time, shows it live, and returns ``(takeover [E, B], command
+        [E, B, 2])`` — the person's takeover (Take over / key T on the page) and latest joystick command."""
+        E, B = pose.shape[:2]
+        dt = self.robot.dt_s
+        if t == 0:
+            with self._cond:
+                if self._phase == "live":
+                    self._end_live()
+                self._lives += 1
+                self._live = {"id": f"live-{self._lives}", "run": int(self._status.get("run", 0)) + 1,
+                              "goal": [round(float(v), 5) for v in goal.reshape(-1, 3)[0].tolist()],
+                              "start": [round(float(v), 5) for v in pose.reshape(-1, 3)[0].tolist()],
+                              "samples": [], "taken": False, "taken_at": None}
+                self._cmd = (0.0, 0.0, 0.0)
+                self._live_t0 = time.monotonic()
+                self._changed("live")
+        delay = self._live_t0 + t * dt - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+        with self._cond:
+            if self._closing:
+                raise KeyboardInterrupt("the teacher page was closed")
+            live = self._live
+            v, w, at = self._cmd
+            if time.monotonic() - at > COMMAND_TIMEOUT_S:
+                v = w = 0.0
+            taken = bool(live["taken"])
+            a = [v, w] if taken else [float(x) for x in learner_action.reshape(-1, 2)[0].tolist()]
+            p = pose.reshape(-1, 3)[0].tolist()
+            live["samples"].append([round(x, 5) for x in (t * dt, p[0], p[1], p[2], *a)])
+        cmd = torch.tensor([v, w], dtype=torch.float32).expand(E, B, 2)
+        return torch.full((E, B), taken, dtype=torch.bool), cmd
+
+    def _end_live(self) -> None:
+        """Write the supervised execution to the session record (under the lock)."""
+        live, self._live = self._live, None
+        if live is None or self.session is None or not live["samples"]:
+            return
+        from aopi_torch.metrics import final_errors
+
+        samples = live["samples"]
+        pose = [s[1:4] for s in samples]
+        err = final_errors(torch.tensor(pose[-1]), torch.tensor(live["goal"]))
+        self.session.write({
+            "kind": "execution", "run": live["run"], "exp": 0, "goal_idx": 0, "teacher": "human (HG-DAgger)",
+            "experiment": self.experiment_names[0] if self.experiment_names else "", "dt_s": self.robot.dt_s,
+            "time_s": [s[0] for s in samples], "pose": pose, "action": [s[4:6] for s in samples],
+            "final_pose": pose[-1], "goal": live["goal"], "success": bool(err.success),
+            "pos_error_m": round(float(err.pos_error_m), 5), "heading_error_rad": round(float(err.heading_error_rad), 5),
+            "advice": [], "takeover": live["taken_at"]})
 
     # ------------------------------------------------------------------------- trainer side
     def _wait(self, ready: Any) -> None:

@@ -221,3 +221,36 @@ def test_a_demonstration_loads_to_the_same_bits_whichever_file_holds_it(tmp_path
         n = int(one["valid"].sum())
         assert torch.equal(one["observation"][0, :n], pool["observation"][i, :n]), i
         assert torch.equal(one["action"][0, :n], pool["action"][i, :n]), i
+
+
+def test_a_person_supervises_hg_dagger_live_and_only_the_takeover_joins_d(tmp_path):
+    out = tmp_path / "out"
+    teach = TeachProcess("--variant", "hg_dagger", "--seed", "1", *SESSION, "--practice-runs", "1", "--out", str(out),
+                         cwd=tmp_path)
+    try:
+        st = teach.wait_phase("live")
+        assert st["pending"]["run"] == 1 and st["pending"]["taken"] is False
+        assert teach.api("advice", {"run": 1, "exp": 0, "goal_idx": 0, "advice": []}).status_code == 409
+        time.sleep(0.8)  # the learner drives, live
+        at = teach.api("takeover", {}).json()["taken_at"]
+        assert at > 10
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 1.2:
+            assert teach.api("teleop", {"v": 0.5, "w": 0.3}).status_code == 200
+            time.sleep(0.04)
+        trace = teach.api("live?since=0").json()
+        assert trace["taken"] and trace["taken_at"] == at
+        assert teach.wait_exit(120) == 0, "".join(teach.err)[-2000:]
+    finally:
+        teach.kill()
+    ds = Dataset.load(out / "dataset")
+    L = int(ds.length[0])
+    src, step = ds.data["source"][0, :L], ds.data["step"][0, :L]
+    taken = src == int(Source.TAKEOVER)
+    s = step[taken].tolist()
+    assert s[0] == at and s == list(range(at, at + len(s)))  # from the takeover to the end, nothing before
+    assert bool((src[~taken] == int(Source.DEMO)).all())
+    acts = ds.data["action"][0, :L][taken]
+    assert int((acts == torch.tensor([0.5, 0.3])).all(-1).sum()) >= 20  # the person's commands drove it
+    rec = read_session(out / "session.jsonl")[-1]
+    assert rec["teacher"] == "human (HG-DAgger)" and rec["takeover"] == at

@@ -69,11 +69,12 @@ def add_parser(subparsers: Any) -> None:
         "`aopi train --teacher recorded --advice-log DIR/advice.jsonl --demos-file DIR/demos.csv` with the "
         "same options rebuilds the same Dataset.",
     )
-    p.add_argument("--variant", default="fb", choices=["fb", "fb_h", "m_demo"],
-                   help="the policy to develop (section 3.1.2; default fb)")
+    p.add_argument("--variant", default="fb", choices=["fb", "fb_h", "m_demo", "hg_dagger"],
+                   help="the policy to develop (section 3.1.2; default fb); hg_dagger: you watch each practice "
+                   "execution live and take over (key T) when it strays, then drive it to the goal")
     p.add_argument("--seed", type=_seed, default=0, metavar="S", help="the experiment's seed (default 0)")
     p.add_argument("--practice-runs", type=_count, default=None, metavar="K",
-                   help="practice runs (default 60 fb, 59 fb_h, 51 m_demo)")
+                   help="practice runs (default 60 fb, 59 fb_h, 51 m_demo, 60 hg_dagger)")
     p.add_argument("--human-demos", type=_count, default=0, metavar="N",
                    help="the first N demonstrations of the demonstration phase are teleoperated on the page, the "
                    "rest scripted (default 0)")
@@ -180,7 +181,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         with TensorBoardLogger(None if args.no_tensorboard else args.logdir, names) as logger:
             result = Trainer(config, teacher=teacher, logger=logger, callback=callback,
-                             path_figures=not args.no_path_figures).run(**ckpt)
+                             path_figures=not args.no_path_figures,
+                             supervisor=teacher if args.variant == "hg_dagger" else None).run(**ckpt)
     except KeyboardInterrupt:
         teacher.close()
         server.stop()

@@ -10,7 +10,8 @@ Teach mode (``aopi teach``)
 
 =======================  =========================================================================================
 ``GET /api/state``       ``{"mode": "teach", "phase", "version", "status", "pending"}``; phase is starting, working,
-                         advice (an execution waits), demo (a teleoperated demonstration runs), finished, stopped;
+                         advice (an execution waits), demo (a teleoperated demonstration runs), live (an
+                         HG-DAgger execution runs under supervision), finished, stopped;
                          ``version`` changes whenever phase or status do (the page polls this).
 ``GET /api/operators``   the operator menu: ``[{"index", "key", "name", "kind", "params", "doc"}]`` (Table 1)
 ``GET /api/execution``   the execution waiting for advice: ``id, run, exp, goal_idx, index, count, experiment,
@@ -26,6 +27,9 @@ Teach mode (``aopi teach``)
 ``GET /api/demo``        ``?since=k``: the running demonstration's goal, start and samples
                          ``[t_s, x, y, θ, v_cmd, ω_cmd]`` from k on
 ``POST /api/demo/done``  end the running demonstration
+``GET /api/live``        ``?since=k``: the practice execution supervised live (HG-DAgger, phase ``live``): goal,
+                         start, ``taken`` / ``taken_at`` and samples ``[t_s, x, y, θ, v, ω]`` from k on
+``POST /api/takeover``   take over the supervised execution; ``/api/teleop`` then drives it to its end
 =======================  =========================================================================================
 
 Review mode (``aopi review DIR``, read-only): ``GET /api/state`` (``mode: "review"``), ``GET /api/operators``,
@@ -184,5 +188,15 @@ def create_app(source: HumanTeacher | ReviewSource, *, token: str) -> FastAPI:
     @app.post("/api/demo/done")
     async def demo_done(request: Request) -> dict[str, Any]:
         return teacher.demo_done()
+
+    @app.get("/api/live")
+    async def live(since: str = "0") -> dict[str, Any]:
+        if not since.isdigit():
+            raise Refused(400, f"since must be a non-negative integer, got {since!r}"[:200])
+        return teacher.live_state(int(since))
+
+    @app.post("/api/takeover")
+    async def takeover(request: Request) -> dict[str, Any]:
+        return teacher.take_over()
 
     return app

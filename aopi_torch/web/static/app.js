@@ -326,8 +326,9 @@ function submit() {
 function setButtons() {
   const advising = S.mode === "teach" && S.phase === "advice";
   for (const id of ["add", "undo", "no-advice", "submit"]) $(id).disabled = !advising;
-  $("advice-ui").hidden = S.mode !== "teach" || S.phase === "demo";
+  $("advice-ui").hidden = S.mode !== "teach" || S.phase === "demo" || S.phase === "live";
   $("demo-ui").hidden = S.phase !== "demo";
+  $("live-ui").hidden = S.phase !== "live";
   $("review-ui").hidden = S.mode !== "review";
 }
 
@@ -368,10 +369,11 @@ function stopDemo() { clearInterval(teleopTimer); clearInterval(demoPoll); teleo
 
 let sending = false;
 async function sendCommand() {
-  if (S.phase !== "demo" || sending) return;
+  if ((S.phase !== "demo" && S.phase !== "live") || sending) return;
   const [v, w] = commandFromInput();
   S.cmd = [v, w];
   $("command").textContent = `v ${v.toFixed(2)} m/s, ω ${w.toFixed(2)} rad/s`;
+  $("live-command").textContent = $("command").textContent;
   sending = true;
   try { await api("teleop", { v, w }); } catch (e) { /* the demonstration may just have ended */ }
   finally { sending = false; }
@@ -382,7 +384,8 @@ async function pollDemo() {
   if (polling) return;
   polling = true;
   try {
-    const d = await api("demo?since=" + S.demoN);
+    const live = S.phase === "live";
+    const d = await api((live ? "live" : "demo") + "?since=" + S.demoN);
     if (!S.demo || S.demo.id !== d.id) {
       S.demo = { id: d.id, goal: d.goal, start: d.start, path: [] };
       S.demoN = 0;
@@ -407,10 +410,19 @@ async function pollDemo() {
       const last = d.samples[d.samples.length - 1];
       $("time").textContent = `${last[0].toFixed(2)} s`;
     }
-    setStatus(`demonstration ${d.index + 1} of ${d.count} (run ${d.run}): drive to the goal — ${S.demoN} steps, ` +
-      `${(S.demoN / 30).toFixed(1)} s`);
+    if (live) {
+      $("takeover").disabled = d.taken;
+      setStatus(`run ${d.run}: the learner drives — ${d.taken ? "YOU have taken over at step " + d.taken_at + ": drive to the goal" : "take over (T) if it strays"} — ${S.demoN} steps`);
+    } else {
+      setStatus(`demonstration ${d.index + 1} of ${d.count} (run ${d.run}): drive to the goal — ${S.demoN} steps, ` +
+        `${(S.demoN / 30).toFixed(1)} s`);
+    }
   } catch (e) { /* ended between polls */ }
   finally { polling = false; }
+}
+
+async function takeOver() {
+  try { await api("takeover", {}); $("takeover").disabled = true; } catch (e) { setStatus("refused: " + e.message); }
 }
 
 async function demoDone() {
@@ -452,7 +464,7 @@ async function poll() {
 
 async function onPhase(st, was) {
   setButtons();
-  if (st.phase !== "demo") stopDemo();
+  if (st.phase !== "demo" && st.phase !== "live") stopDemo();
   if (st.mode === "review") return;
   const p = st.pending;
   if (st.phase === "advice") {
@@ -463,8 +475,8 @@ async function onPhase(st, was) {
       drawExecution();
     }
     setStatus(`run ${S.exec.run}: execution ${S.exec.index + 1} of ${S.exec.count} (${S.exec.experiment}) is waiting for advice`);
-  } else if (st.phase === "demo") {
-    if (was !== "demo") startDemo();
+  } else if (st.phase === "demo" || st.phase === "live") {
+    if (was !== st.phase || !S.demo || (p && S.demo.id !== p.id)) startDemo();
   } else if (st.phase === "working") {
     if (was === "demo") setStatus("demonstration recorded — re-deriving the policy…");
     else if (was !== "advice") setStatus((st.status && st.status.message) || "the learner is working…");
@@ -518,8 +530,9 @@ async function showRecord(i) {
 // ------------------------------------------------------------------------------------------ wiring
 document.addEventListener("keydown", (evt) => {
   if (evt.key.startsWith("Arrow") || evt.key === "Shift") {
-    if (S.phase === "demo") { S.keys.add(evt.key); evt.preventDefault(); return; }
+    if (S.phase === "demo" || S.phase === "live") { S.keys.add(evt.key); evt.preventDefault(); return; }
   }
+  if ((evt.key === "t" || evt.key === "T") && S.phase === "live") { takeOver(); return; }
   if (evt.target && evt.target.tagName === "SELECT") return;
   if (evt.key === " ") { togglePlay(); evt.preventDefault(); return; }
   if (S.mode === "review") {
@@ -547,6 +560,7 @@ $("undo").onclick = undo;
 $("no-advice").onclick = () => { if (S.phase === "advice") send([]); };
 $("submit").onclick = submit;
 $("demo-done").onclick = demoDone;
+$("takeover").onclick = takeOver;
 $("prev").onclick = () => showRecord(S.recordIdx - 1);
 $("next").onclick = () => showRecord(S.recordIdx + 1);
 
