@@ -6,12 +6,18 @@
     {"seeds": [...], "config": {...},
      "policies": {NAME: {"success_rate": STAT, "pos_error_m": STAT, "heading_error_rad": STAT,
                          "dataset_size": STAT, "practice_runs": int,
+                         "teacher_effort": {COUNTER: STAT, ..., "teacher_time_s": STAT},
                          "curve": [{"run": int, "success_rate": float, "pos_error_m": float,
-                                    "heading_error_rad": float, "dataset_size": float}, ...]}}}
+                                    "heading_error_rad": float, "dataset_size": float,
+                                    "teacher_time_s": float}, ...]}},
+     "paired": [{"a", "b", "key", "n", "mean_diff", "ci95", "t", "p"}, ...]}
 
 with ``STAT = {"mean": float, "ci95": [lo, hi], "per_seed": [...]}`` (95 % t interval over seeds, clipped to
 the values the statistic can take: [0, 1] for ``success_rate``, ≥ 0 for the errors and the dataset size) and
-NAME in ``base``, ``fb``, ``fb_h``, ``m_demo``. ``success_rate`` is a fraction in [0, 1]. A curve point is the
+NAME in ``base``, ``fb``, ``fb_h``, ``m_demo``, ``dagger``, ``hg_dagger``. COUNTER: the teacher-effort counters
+(:data:`aopi_torch.interactive.EFFORT_KEYS`), totals over the run; ``teacher_time_s`` from
+:class:`~aopi_torch.interactive.EffortModel` (on a curve point: cumulative up to that run). ``paired``: the
+paired t-tests of :data:`PAIRED` whose two policies both ran (:func:`paired_comparison`). ``success_rate`` is a fraction in [0, 1]. A curve point is the
 mean over seeds of the intermediate policies after ``run`` practice runs (a seed stopped early by the
 plateau rule keeps its last value). The file holds no timings, so one seed list gives one file, byte for
 byte.
