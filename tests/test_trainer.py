@@ -222,7 +222,14 @@ def test_tensorboard_tags_and_run_folders(tmp_path):
     want = {"eval/success_rate", "eval/pos_error_m", "eval/heading_error_rad", "data/size", "data/added",
             "fit/loocv_mse", "fit/inv_bandwidth/0", "fit/inv_bandwidth/1", "fit/inv_bandwidth/2"}
     want |= {f"teacher/operator/{op.name}" for op in POSITIONING}
+    from aopi_torch.interactive import EFFORT_KEYS
+
+    want |= {f"teacher/effort/{k}" for k in EFFORT_KEYS} | {"teacher/effort/time_s_cumulative"}
     assert want <= tags
+    assert [e.value for e in acc.Scalars("teacher/effort/demos")] == [3, 0, 0]  # run 0: the 3 demonstrations
+    assert [e.value for e in acc.Scalars("teacher/effort/shown")] == [0, 1, 1]  # one execution per run
+    cum = [e.value for e in acc.Scalars("teacher/effort/time_s_cumulative")]
+    assert cum[0] > 0 and cum[0] < cum[1] < cum[2]
     assert "eval/ground_paths" in acc.Tags()["images"]
     assert [e.step for e in acc.Scalars("data/size")] == [0, 1, 2]
     assert [e.step for e in acc.Scalars("eval/success_rate")] == [0, 2]  # run 0 and the final policy
