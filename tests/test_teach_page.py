@@ -226,3 +226,61 @@ def test_a_person_teaches_through_the_page(browser, tmp_path):
         assert torch.equal(again.data[key][0, :L], ds.data[key][0, :L]), key
     a, b = torch.load(out / "regressor.pt"), torch.load(tmp_path / "replay" / "regressor.pt")
     assert torch.equal(a["log_s"], b["log_s"])
+
+
+def test_review_steps_through_a_finished_run(browser, tmp_path):
+    import subprocess
+    import sys
+
+    from aopi_torch.teachers.session import read_session
+
+    from teach_session import BASE
+
+    r = aopi("train", "--variant", "fb", "--seeds", "0,", *BASE, "--practice-runs", "2", "--regressor", "knn",
+             "--out", str(tmp_path / "run"), cwd=tmp_path)
+    assert r.returncode == 0, r.stderr[-2000:]
+    records = read_session(tmp_path / "run" / "session.jsonl")
+    proc = subprocess.Popen([sys.executable, "-m", "aopi_torch.cli", "review", str(tmp_path / "run"), "--no-browser"],
+                            stdout=subprocess.PIPE, text=True, cwd=tmp_path)
+    try:
+        line = proc.stdout.readline()
+        assert line.startswith("F3MRP review page: ")
+        page = browser.new_page(viewport={"width": 1200, "height": 800})
+        page.goto(line.split(": ", 1)[1].split()[0])
+        wait_status(page, f"record 1 of {len(records)}")
+        assert n_vertices(page, "ground-path") == len(records[0]["pose"])
+        for i in range(1, len(records)):
+            page.get_by_test_id("next").click()
+            wait_status(page, f"record {i + 1} of {len(records)}")
+            assert n_vertices(page, "ground-path") == len(records[i]["pose"])
+            assert page.locator("[data-testid=review-advice] li").count() == len(records[i].get("advice", []))
+        assert page.get_by_test_id("submit").is_hidden()  # read-only
+    finally:
+        proc.kill()
+        proc.wait(10)
+
+
+def test_hg_dagger_takeover_by_key_press(browser, tmp_path):
+    teach = TeachProcess("--variant", "hg_dagger", "--seed", "4", "--demos", "2", "--test-goals", "3",
+                         "--practice-runs", "1", "--no-tensorboard", "--no-path-figures", "--quiet",
+                         "--out", str(tmp_path / "out"), cwd=tmp_path)
+    try:
+        page = browser.new_page(viewport={"width": 1200, "height": 800})
+        page.goto(teach.url)
+        page.wait_for_selector("[data-testid=takeover]", state="visible", timeout=120_000)
+        time.sleep(0.6)
+        page.keyboard.press("t")
+        page.wait_for_function("document.querySelector('[data-testid=status]').textContent.includes('taken over')")
+        page.keyboard.down("ArrowUp")
+        time.sleep(1.0)
+        page.keyboard.up("ArrowUp")
+        live = teach.api("live?since=0").json()
+        assert live["taken"] and n_vertices(page, "demo-path") > 20
+        assert teach.wait_exit(120) == 0, "".join(teach.err)[-2000:]
+    finally:
+        teach.kill()
+    ds = Dataset.load(tmp_path / "out" / "dataset")
+    L = int(ds.length[0])
+    taken = ds.data["source"][0, :L] == int(Source.TAKEOVER)
+    assert int(taken.sum()) > 0 and ds.data["step"][0, :L][taken][0] == live["taken_at"]
+    assert bool((ds.data["action"][0, :L][taken][:, 0] == 0.6).any())  # the key press drove it
