@@ -92,6 +92,7 @@ def expert_rollout(
     gate: torch.Tensor,
     keys: torch.Tensor,
     max_steps: int,
+    supervisor: Any = None,
 ) -> tuple[TensorDict, torch.Tensor, torch.Tensor]:
     """Execute goals ``[E, B, 3]`` with the learner, the expert mixed in (DAgger) or taking over (HG-DAgger).
 
@@ -101,12 +102,20 @@ def expert_rollout(
     keys (the robot's noise and the β coin, per experiment). Returns ``(rollout [E, B, T], expert_action
     [E, B, T, 2]`` — the expert's action at every visited state — ``, expert_drove [E, B, T])`` (bool: the step
     executed the expert's action).
+
+    supervisor: a person supervising live instead of the gate (HG-DAgger on the F3MRP page): every step
+    ``supervisor.supervise(t, pose [E, B, 3], goals, learner_action) -> (takeover [E, B] bool, command [E, B, 2])``
+    (it paces the steps at wall-clock time); a takeover lasts to the end of the execution and ``command`` is the
+    expert's action from then on.
     """
     from .envs.noise import CounterNoise
     from .envs.rollout import rollout_from_state
 
     E, B = goals.shape[:2]
-    coin = CounterNoise(keys).derive(11)
+    # the β coin of every step, drawn once per rollout (one counter-noise call, not one per step); skipped when
+    # no experiment mixes (β ∈ {0, 1})
+    mixing = bool(((beta > 0) & (beta < 1)).any())
+    coins = CounterNoise(keys).derive(11).uniform(0, (E, B, max_steps))[..., 0].to(torch.float32) if mixing else None
     expert_acts: list[torch.Tensor] = []
     drove: list[torch.Tensor] = []
     mem = {"best": torch.full((E, B), float("inf")), "taken": torch.zeros(E, B, dtype=torch.bool)}
@@ -115,11 +124,16 @@ def expert_rollout(
         with torch.no_grad():
             mine = learner(obs)
         pose = state.pose
-        ea = expert(pose, goals)
-        dist = torch.linalg.vector_norm(goals[..., :2] - pose[..., :2], dim=-1)
-        mem["best"] = torch.minimum(mem["best"], dist)
-        mem["taken"] = mem["taken"] | (gate[:, None] & (dist > mem["best"] + HG_GATE_M))
-        use = mem["taken"] | (coin.uniform(t, (E, B))[..., 0].to(torch.float32) < beta[:, None])
+        if supervisor is not None:
+            wants, ea = supervisor.supervise(t, pose, goals, mine)
+            mem["taken"] = mem["taken"] | (gate[:, None] & wants)
+        else:
+            ea = expert(pose, goals)
+            dist = torch.linalg.vector_norm(goals[..., :2] - pose[..., :2], dim=-1)
+            mem["best"] = torch.minimum(mem["best"], dist)
+            mem["taken"] = mem["taken"] | (gate[:, None] & (dist > mem["best"] + HG_GATE_M))
+        expert_turn = (coins[..., t] < beta[:, None]) if coins is not None else (beta[:, None] >= 1).expand(E, B)
+        use = mem["taken"] | expert_turn
         expert_acts.append(ea.clone())
         drove.append(use.clone())
         return torch.where(use[..., None], ea, mine)

@@ -70,11 +70,12 @@ def add_parser(subparsers: Any) -> None:
         "`aopi train --teacher recorded --advice-log DIR/advice.jsonl --demos-file DIR/demos.csv` with the "
         "same options rebuilds the same Dataset.",
     )
-    p.add_argument("--variant", default="fb", choices=["fb", "fb_h", "m_demo"],
-                   help="the policy to develop (section 3.1.2; default fb)")
+    p.add_argument("--variant", default="fb", choices=["fb", "fb_h", "m_demo", "hg_dagger"],
+                   help="the policy to develop (section 3.1.2; default fb); hg_dagger: you watch each practice "
+                   "execution live and take over (key T) when it strays, then drive it to the goal")
     p.add_argument("--seed", type=_seed, default=0, metavar="S", help="the experiment's seed (default 0)")
     p.add_argument("--practice-runs", type=count("--practice-runs", lo=0, hi=MAX_PRACTICE_RUNS), default=None,
-                   metavar="K", help="practice runs (default: 60 for fb, 59 for fb_h, 51 for m_demo)")
+                   metavar="K", help="practice runs (default: 60 for fb, 59 for fb_h, 51 for m_demo, 60 for hg_dagger)")
     p.add_argument("--human-demos", type=count("--human-demos", lo=0, hi=MAX_GOALS), default=0, metavar="N",
                    help="the first N demonstrations of the demonstration phase are teleoperated on the page, the "
                    "rest scripted (default 0)")
@@ -181,7 +182,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         with TensorBoardLogger(None if args.no_tensorboard else args.logdir, names) as logger:
             result = Trainer(config, teacher=teacher, logger=logger, callback=callback,
-                             path_figures=not args.no_path_figures).run(**ckpt)
+                             path_figures=not args.no_path_figures,
+                             supervisor=teacher if args.variant == "hg_dagger" else None).run(**ckpt)
     except KeyboardInterrupt:
         teacher.close()
         server.stop()
