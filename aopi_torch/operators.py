@@ -103,6 +103,8 @@ class Operator:
     params: tuple[str, ...]
     fn: OperatorFn
     doc: str = ""
+    #: one line in plain words, for a person choosing advice (the F3MRP page's menu); ``doc`` has the formula
+    summary: str = ""
 
     @property
     def num_params(self) -> int:
@@ -296,27 +298,36 @@ def make_positioning_operators(
     return (
         Operator("reset_goal", "observation", (), reset_goal,
                  "Reset goal, recompute observation: g' = final true pose reached; "
-                 "z'_t = positioning_features(odom_t, g'); a'_t = a_t."),
+                 "z'_t = positioning_features(odom_t, g'); a'_t = a_t.",
+                 summary="Where the robot ended is fine: learn the segment as driving to that final pose instead."),
         Operator("no_turning", "action", (), no_turning,
-                 "No turning: (v'_t, ω'_t) = (v_t, 0)."),
+                 "No turning: (v'_t, ω'_t) = (v_t, 0).",
+                 summary="It should not have turned here: keep the speed, no rotation."),
         Operator("start_turning", "action", ("cw", "ccw"), start_turning,
-                 f"Start turning: ω'_t = ω_t ± max(|v|̄ / {radius} m, {frac}·ω_max) (cw −, ccw +); v'_t = v_t."),
+                 f"Start turning: ω'_t = ω_t ± max(|v|̄ / {radius} m, {frac}·ω_max) (cw −, ccw +); v'_t = v_t.",
+                 summary="It should have been turning here: add a clockwise (cw) or counter-clockwise (ccw) turn."),
         Operator("smooth_rotational_speed", "action", ("dec", "inc"), smooth_rotational_speed,
                  f"Smooth rotational speed: ω'_t = ω_t ± sgn(ω̄)·max({d_w}·|ω|̄, {f_w}·ω_max) (dec −, inc +; "
-                 "sgn(ω̄) the segment's turning direction, + when ω̄ = 0); v'_t = v_t."),
+                 "sgn(ω̄) the segment's turning direction, + when ω̄ = 0); v'_t = v_t.",
+                 summary="It turned too little (inc) or too much (dec) here: turn faster or slower, same direction."),
         Operator("no_translation", "action", (), no_translation,
-                 "No translation: (v'_t, ω'_t) = (0, ω_t)."),
+                 "No translation: (v'_t, ω'_t) = (0, ω_t).",
+                 summary="It should not have driven forward here: turn in place, no translation."),
         Operator("smooth_translational_speed", "action", ("dec", "inc"), smooth_translational_speed,
                  f"Smooth translational speed: v'_t = v_t ± Δv, Δv = max({d_v}·|v|̄, {f_v}·v_max) (dec −, inc +); "
-                 "ω'_t = ω_t."),
+                 "ω'_t = ω_t.",
+                 summary="It drove too slowly (inc) or too fast (dec) here: change the speed."),
         Operator("translational_acceleration", "action", ("dec", "inc"), translational_acceleration,
                  f"Translational [ac/de]celeration: v'_t = v_t ± {rho}·Δv·r_t, Δv as op 5 (dec −, inc +); "
-                 "ω'_t = ω_t."),
+                 "ω'_t = ω_t.",
+                 summary="It should speed up (inc) or slow down (dec) gradually over this segment."),
         Operator("turn_tightness", "action", ("less", "more"), turn_tightness,
                  f"Turn tightness: v'_t = (1 ∓ {tau})·v_t, ω'_t = (1 ± {tau})·ω_t (less: v up, ω down; "
-                 "more: ω up, v down)."),
+                 "more: ω up, v down).",
+                 summary="The turn was too wide (more: tighter) or too tight (less: wider)."),
         Operator("stop_all_motion", "action", (), stop_all_motion,
-                 "Stop all motion: (v'_t, ω'_t) = (0, 0)."),
+                 "Stop all motion: (v'_t, ω'_t) = (0, 0).",
+                 summary="It should have stopped here: no translation, no rotation."),
     )
 
 

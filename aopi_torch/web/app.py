@@ -13,7 +13,8 @@ Teach mode (``aopi teach``)
                          advice (an execution waits), demo (a teleoperated demonstration runs), live (an
                          HG-DAgger execution runs under supervision), finished, stopped;
                          ``version`` changes whenever phase or status do (the page polls this).
-``GET /api/operators``   the operator menu: ``[{"index", "key", "name", "kind", "params", "doc"}]`` (Table 1)
+``GET /api/operators``   the operator menu: ``[{"index", "key", "name", "kind", "params", "summary", "doc"}]``
+                         (Table 1; ``summary`` one plain line, ``doc`` the formula)
 ``GET /api/execution``   the execution waiting for advice: ``id, run, exp, goal_idx, index, count, experiment,
                          trace_length, dt_s, time_s[], pose[[x, y, θ]] (true ground path, one per sample),
                          action[[v, ω]], final_pose, goal, success, pos_error_m, heading_error_rad`` (409 if none)
@@ -146,7 +147,8 @@ def create_app(source: HumanTeacher | ReviewSource, *, token: str) -> FastAPI:
     async def operators() -> list[dict[str, Any]]:
         ops = source.operators
         return [{"index": i, "key": str(i + 1) if i < 9 else "", "name": op.name, "kind": op.kind,
-                 "params": list(op.params), "doc": op.doc} for i, op in enumerate(ops)]
+                 "params": list(op.params), "summary": op.summary or op.doc.split(":")[0], "doc": op.doc}
+                for i, op in enumerate(ops)]
 
     if review:
         @app.get("/api/review")

@@ -132,10 +132,9 @@ function renderOperators() {
     b.dataset.testid = "op-" + op.name;
     b.setAttribute("data-testid", "op-" + op.name);
     b.dataset.name = op.name;
-    const line = op.doc.split(":")[0];
     b.innerHTML = `<b>${op.key}</b> ${op.name.replace(/_/g, " ")} <small></small>`;
-    b.querySelector("small").textContent = op.doc;
-    b.title = line;
+    b.querySelector("small").textContent = op.summary;
+    b.title = op.doc;  // the formula, on hover
     b.onclick = () => pickOperator(op.name);
     box.appendChild(b);
   }
