@@ -2,7 +2,4 @@ import os
 
 # numpy/scipy BLAS threads fight torch's on a 2-core machine.
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-
-import torch
-
-torch.set_flush_denormal(True)
+# (no torch.set_flush_denormal here: production never sets it, so the tests must not depend on it)
