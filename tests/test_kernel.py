@@ -12,6 +12,8 @@ from regressor_contract import RegressorContract
 
 from aopi_torch.regressors import KernelRegressor, make
 from aopi_torch.regressors import _kernel_native as native_mod
+from aopi_torch.regressors import _kernel_torch as dense
+from aopi_torch.regressors._kernel_backends import loss_sums_from_terms
 from aopi_torch.regressors.kernel import kernel_weights, loo_terms
 from aopi_torch.regressors.synthetic import positioning_like_data
 
@@ -84,7 +86,7 @@ def test_predict_on_three_points_is_the_hand_computed_weighted_mean(backend: str
     loo0 = (w / w.sum()) @ THREE_ACT[1:]
     yhat, _ = loo_terms(
         THREE_OBS[None], THREE_ACT[None], torch.tensor([3]), THREE_S.log().view(1, 1, 3),
-        torch.tensor([[0]]), native=backend == "native",
+        torch.tensor([[0]]), backend=backend,
     )
     torch.testing.assert_close(yhat[0, 0], loo0, atol=1e-6, rtol=1e-6)
 
@@ -109,19 +111,24 @@ def test_loocv_gradient_matches_finite_differences(per_output: bool) -> None:
     n, qidx = torch.tensor([40]), torch.arange(40)[None]
     p = 2 if per_output else 1
     theta = torch.tensor([[0.3, 1.1, -0.7], [1.4, 0.2, -1.5]], dtype=torch.float64)[:p].view(1, p, 3)
-    reg = KernelRegressor(per_output=per_output, backend="torch")
+    reg = _with_inv_bandwidth(obs.double(), act.double(), theta[0].exp().squeeze(0), backend="torch")
+    del x, y, n, qidx
 
     def loss(t: torch.Tensor) -> torch.Tensor:
-        return reg._loo(x, y, n, t, qidx, False)[0]
+        with torch.no_grad():
+            reg.log_inv_bandwidth.copy_(t)
+        return reg.loo_mse(obs.double(), act.double()).sum()
 
-    _, grad = reg._loo(x, y, n, theta, qidx, False)
+    reg.log_inv_bandwidth.grad = None
+    loss(theta).backward()
+    grad = reg.log_inv_bandwidth.grad.clone()
     fd = torch.zeros_like(theta)
     h = 1e-6
     for g in range(p):
         for d in range(3):
             step = torch.zeros_like(theta)
             step[0, g, d] = h
-            fd[0, g, d] = (loss(theta + step)[0, g] - loss(theta - step)[0, g]) / (2 * h)
+            fd[0, g, d] = (loss(theta + step) - loss(theta - step)).detach() / (2 * h)
     torch.testing.assert_close(grad, fd, atol=1e-8, rtol=1e-6)
     assert grad.abs().max() > 1e-3  # a real slope, not a flat spot
 
@@ -134,16 +141,15 @@ def test_native_kernel_matches_torch_path(per_output: bool) -> None:
     p = 2 if per_output else 1
     log_s = torch.tensor([[[2.0, 1.5, 0.1], [0.5, 2.5, -1.0]], [[1.0, 3.0, 0.0], [2.2, 0.4, 0.3]]])[:, :p]
     qidx = torch.tensor([[0, 5, 699, 511, 512, -1], [554, 3, 100, 512, -1, -1]])
-    y_nat, j_nat = loo_terms(obs, act, n, log_s, qidx, native=True, threads=2)
-    y_ref, j_ref = loo_terms(obs.double(), act.double(), n, log_s.double(), qidx, native=False)
+    y_nat, j_nat = loo_terms(obs, act, n, log_s, qidx, backend="native", threads=2)
+    y_ref, j_ref = loo_terms(obs.double(), act.double(), n, log_s.double(), qidx, backend="torch")
     ok = qidx >= 0
     torch.testing.assert_close(y_nat[ok].double(), y_ref[ok], atol=2e-5, rtol=1e-4)
     torch.testing.assert_close(j_nat[ok].double(), j_ref[ok], atol=2e-5, rtol=1e-4)
     q = _data(37, seed=4, e=2)[0]
     out_nat = native_mod.nw_predict(q, obs.transpose(1, 2), act.transpose(1, 2), n, log_s.exp(), threads=2)
-    from aopi_torch.regressors.kernel import _torch_terms
-
-    out_ref, _ = _torch_terms(q.double(), None, obs.double(), act.double(), n, log_s.double(), need_jac=False)
+    out_ref, _, _ = dense.predict(q.double(), obs.double().transpose(1, 2), act.double().transpose(1, 2), n,
+                                  log_s.double().exp())
     torch.testing.assert_close(out_nat.double(), out_ref, atol=2e-5, rtol=1e-4)
 
 
@@ -161,14 +167,14 @@ def test_native_loo_hessian_matches_finite_differences_of_the_jacobian(per_outpu
     sq = torch.where(qidx >= 0, lay.rank.gather(1, qidx.clamp_min(0)), -1)
     yhat, jac, hess = native_mod.nw_loo_hess(sq, lay.xt, lay.yt, n, log_s.double().exp(), threads=2)
     assert hess is not None and yhat.dtype == dtype and xd.shape == (2, 6, 3)
-    y_ref, j_ref = loo_terms(x, y, n, log_s.double(), qidx, native=False)
+    y_ref, j_ref = loo_terms(x, y, n, log_s.double(), qidx, backend="torch")
     h = 1e-5
     cols = []
     for d in range(3):
         step = torch.zeros(2, p, 3, dtype=torch.float64)
         step[..., d] = h
-        jp = loo_terms(x, y, n, log_s.double() + step, qidx, native=False)[1]
-        jm = loo_terms(x, y, n, log_s.double() - step, qidx, native=False)[1]
+        jp = loo_terms(x, y, n, log_s.double() + step, qidx, backend="torch")[1]
+        jm = loo_terms(x, y, n, log_s.double() - step, qidx, backend="torch")[1]
         cols.append((jp - jm) / (2 * h))  # d jac[..., a] / d log s_d
     full = torch.stack(cols, dim=-1)  # [E, M, 2, 3, 3]
     pairs = [(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)]
@@ -181,19 +187,13 @@ def test_native_loo_hessian_matches_finite_differences_of_the_jacobian(per_outpu
     assert h_ref[ok].abs().max() > 0.1  # real curvature, not a flat spot
     assert (hess[~ok] == 0).all()
     # the kernel's own loss sums equal the loss, gradient and Hessian assembled from its per-row terms
-    from aopi_torch.regressors.kernel import _loss_grad_hess
-
     sums = torch.empty(2, p, 10, dtype=torch.float64)
     native_mod.nw_loo_hess(sq, lay.xt, lay.yt, n, log_s.double().exp(), threads=2, sums=sums)
     target = lay.yt.transpose(1, 2).double().gather(1, sq.clamp_min(0)[..., None].expand(-1, -1, 2))
-    f, g, hh = _loss_grad_hess(yhat.double(), jac.double(), hess.double(), target, ok, p)
-    scale = (0.5 if p == 1 else 1.0) / ok.sum(1).double()[:, None]
+    ref_sums = loss_sums_from_terms(yhat.double(), jac.double(), hess.double(), target, ok, p)
     # (float32: the kernel's residual is not rounded through yhat, so it is the more precise one)
-    tol = {"atol": 1e-12, "rtol": 1e-9} if dtype == torch.float64 else {"atol": 1e-7, "rtol": 1e-4}
-    torch.testing.assert_close(sums[..., 0] * scale, f, **tol)
-    torch.testing.assert_close(sums[..., 1:4] * 2 * scale[..., None], g, **tol)
-    pair = torch.tensor([[0, 1, 2], [1, 3, 4], [2, 4, 5]])
-    torch.testing.assert_close(sums[..., 4:][..., pair] * 2 * scale[..., None, None], hh, **tol)
+    tol = {"atol": 1e-12, "rtol": 1e-9} if dtype == torch.float64 else {"atol": 1e-6, "rtol": 1e-4}
+    torch.testing.assert_close(sums, ref_sums, **tol)
 
 
 @pytest.mark.parametrize("per_output", [False, True])
@@ -206,9 +206,12 @@ def test_native_fit_reaches_the_float64_optimum(per_output: bool) -> None:
     assert report.extra["float64_polish"] and report.extra["prefit_evaluations"] > 0
     assert report.extra["converged"].all()
     p = 2 if per_output else 1
-    log_s = reg._log_s.double()
-    f, g = reg._loo(obs.double()[None], act.double()[None] - act.double().mean(0), torch.tensor([600]), log_s,
-                    torch.arange(600)[None], False)
+    log_s = reg.log_inv_bandwidth.detach().double()
+    ref = _with_inv_bandwidth(obs.double(), act.double(), log_s[0].exp().squeeze(0), backend="torch")
+    mse = ref.loo_mse(obs.double(), act.double())  # [2]
+    mse.sum().backward()
+    g = ref.log_inv_bandwidth.grad / (2 if p == 1 else 1)  # the fit's loss: the mean over outputs (shared)
+    f = (mse.mean() if p == 1 else mse).detach()[None].view(1, p)
     var = obs.double().var(0, unbiased=False)
     at_low = log_s[0] <= torch.log(1e-12 / var) + 1e-6
     # 1e-6: Σ⁻¹ is stored in float32 (its rounding alone moves the gradient by ~1e-7); the float32
@@ -223,9 +226,9 @@ def test_pruned_native_loo_matches_torch_at_large_inverse_bandwidth() -> None:
     obs, act = _data(2000, seed=18)
     log_s = torch.tensor([[[5.5, 4.0, 3.0]]])
     qidx = torch.arange(0, 2000, 7)[None]
-    y_nat, j_nat = loo_terms(obs[None], act[None], torch.tensor([2000]), log_s, qidx, native=True)
+    y_nat, j_nat = loo_terms(obs[None], act[None], torch.tensor([2000]), log_s, qidx, backend="native")
     y_ref, j_ref = loo_terms(
-        obs.double()[None], act.double()[None], torch.tensor([2000]), log_s.double(), qidx, native=False
+        obs.double()[None], act.double()[None], torch.tensor([2000]), log_s.double(), qidx, backend="torch"
     )
     torch.testing.assert_close(y_nat.double(), y_ref, atol=2e-5, rtol=1e-4)
     torch.testing.assert_close(j_nat.double(), j_ref, atol=2e-4, rtol=1e-3)

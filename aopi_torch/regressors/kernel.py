@@ -8,37 +8,41 @@ softmax (log-sum-exp), so a query far from every point gets the nearest point's 
 others, its own weight masked); each experiment of a batch ``[E, N, .]`` has its own ``s``, all
 fitted in one computation.
 
-Two numerical paths compute the same quantities: a fused C++ kernel (built on first use, see
-``_kernel_native``) for float32, and a chunked pure-torch path (any float dtype; the fallback).
-The native fit is a batched, box-bounded Newton method on ``log s`` with the analytic Hessian (the
-weights are a softmax of a linear function of ``s``, so all derivatives are weighted moments of the
-pairwise squared differences, accumulated in the same fused pass): a cold fit of more than 512 rows
-starts from a fit on a 256-row subsample, the float32 phase stops in the optimum's quadratic basin,
-and full-LOO fits of up to 2²³ kernel pairs finish with a float64 Newton polish (exact data, a float64
-kernel), so the result is the float64 optimum. The torch path uses an analytic-gradient BFGS.
+:class:`KernelRegressor` is a ``torch.nn.Module`` whose parameter ``log_inv_bandwidth [E, P, 3]`` holds
+log Σ⁻¹. ``predict`` and ``loo_mse`` are differentiable in it (and ``predict`` in the queries) on every
+backend (``_kernel_autograd``), so any ``torch.optim`` optimizer can fit Σ⁻¹. The kernels come from one
+of three backends (``_kernel_backends``): a g++-built C++ kernel, the same algorithm compiled by numba
+(no system compiler needed), or dense torch; ``auto`` takes the first that works here.
+
+The built-in :meth:`KernelRegressor.fit` is a second-order gradient method, the same on every backend:
+a batched, box-bounded Newton method on ``log s`` with the analytic Hessian (the weights are a softmax
+of a linear function of ``s``, so all derivatives are weighted moments of the pairwise squared
+differences, accumulated in the same fused pass). A cold fit of more than 512 rows starts from a fit on
+a 256-row subsample, the first phase (in the data's dtype) stops in the optimum's quadratic basin, and
+full-LOO fits of up to 2²¹ kernel pairs finish with a float64 Newton polish, so the result is the
+float64 optimum whichever backend computed it.
 """
 
 from __future__ import annotations
 
 import contextlib
 import time
-from typing import Any, Literal
+from typing import Any
 
 import torch
+from torch import nn
 
 from ..envs.threads import intra_op_threads
+from . import _kernel_autograd as autograd
+from . import _kernel_backends as backends
 from ._inputs import fit_inputs, masked_mean_std, query_inputs
-from ._kernel_native import Layout, library, nw_loo, nw_loo_hess, nw_predict, sort_dim, sorted_layout
-from ._kernel_optim import MinimizeResult, minimize_bfgs, minimize_newton
+from ._kernel_backends import BackendName
+from ._kernel_native import Layout, sort_dim, sorted_layout
+from ._kernel_optim import MinimizeResult, minimize_newton
+from ._kernel_torch import softmax_flushed
 from .base import FitReport, register
 
 __all__ = ["KernelRegressor", "kernel_weights", "loo_terms"]
-
-_CUT = -80.0  # weights below exp(-80) of the largest are exactly 0 (no subnormals; same in C++)
-_PAIRS_PER_CHUNK = 1 << 20  # torch path: query rows per chunk so that E·rows·N stays near this
-_POLISH_PAIRS = 1 << 21  # experiments whose full LOO has at most this many kernel pairs end with a float64 polish
-_MAX_STEP = 2.0  # the largest change of any log s in one Newton iteration
-_PREFIT_ROWS = 256  # polished cold fits of more than twice this many rows start from a subsample's fit
 
 
 def kernel_weights(
@@ -61,59 +65,13 @@ def kernel_weights(
     logits = -(((query[:, None, :] - obs[None, :, :]) ** 2) * inv_bandwidth).sum(-1)
     if mask is not None:
         logits = logits.masked_fill(~mask[None, :], float("-inf"))
-    return _softmax_flushed(logits)
+    return softmax_flushed(logits)
 
 
-def _softmax_flushed(logits: torch.Tensor) -> torch.Tensor:
-    """Softmax over the last dim; weights below exp(_CUT) of the largest become 0, all -inf rows give 0."""
-    top = logits.amax(-1, keepdim=True)
-    top = torch.where(torch.isfinite(top), top, torch.zeros((), dtype=logits.dtype))
-    u = logits - top
-    w = torch.exp(u.clamp_min(_CUT)).masked_fill(u < _CUT, 0.0)
-    z = w.sum(-1, keepdim=True)
-    return w / torch.where(z > 0, z, torch.ones((), dtype=w.dtype))
-
-
-def _torch_terms(
-    q: torch.Tensor,
-    self_idx: torch.Tensor | None,
-    x: torch.Tensor,
-    y: torch.Tensor,
-    lengths: torch.Tensor,
-    log_s: torch.Tensor,
-    *,
-    need_jac: bool,
-) -> tuple[torch.Tensor, torch.Tensor | None]:
-    """Pure-torch NW prediction (and d yhat / d log s) for queries ``q [E, M, 3]``; chunked over M."""
-    e, m, _ = q.shape
-    n = x.shape[1]
-    p = log_s.shape[1]
-    s = log_s.exp()
-    cols = torch.arange(n)
-    valid = cols[None, :] < lengths[:, None]  # [E, N]
-    chunk = max(1, _PAIRS_PER_CHUNK // max(1, e * n * p))
-    yhats, jacs = [], []
-    for c0 in range(0, m, chunk):
-        qc = q[:, c0 : c0 + chunk]
-        # exact squared differences per input, [E, c, N] each (no [c, N, 3] intermediate, no expansion)
-        diff2 = [(qc[:, :, None, d] - x[:, None, :, d]) ** 2 for d in range(3)]
-        logits = -s[:, :, 0, None, None] * diff2[0][:, None]
-        for d in (1, 2):
-            logits = logits.addcmul_(s[:, :, d, None, None], diff2[d][:, None], value=-1.0)  # [E, P, c, N]
-        keep = valid[:, None, :].expand(e, qc.shape[1], n)
-        if self_idx is not None:
-            keep = keep & (cols[None, None, :] != self_idx[:, c0 : c0 + chunk, None])
-        w = _softmax_flushed(logits.masked_fill_(~keep[:, None], float("-inf")))
-        ey = w @ y[:, None]  # [E, P, c, 2]
-        yhats.append(ey[:, 0] if p == 1 else torch.stack([ey[:, 0, :, 0], ey[:, 1, :, 1]], dim=-1))
-        if need_jac:
-            wd = [w * diff2[d][:, None] for d in range(3)]  # [E, P, c, N]
-            ed = torch.stack([t.sum(-1) for t in wd], dim=-1)  # [E, P, c, 3]
-            eyd = torch.stack([t @ y[:, None] for t in wd], dim=-1)  # [E, P, c, 2, 3]
-            jac = -s[:, :, None, None, :] * (eyd - ey[..., None] * ed[:, :, :, None, :])  # [E, P, c, 2, 3]
-            jacs.append(jac[:, 0] if p == 1 else torch.stack([jac[:, 0, :, 0], jac[:, 1, :, 1]], dim=2))
-    yhat = torch.cat(yhats, dim=1)
-    return yhat, (torch.cat(jacs, dim=1) if need_jac else None)
+_POLISH_PAIRS = 1 << 21  # experiments whose full LOO has at most this many kernel pairs end with a float64 polish
+_MAX_STEP = 2.0  # the largest change of any log s in one Newton iteration
+_PREFIT_ROWS = 256  # polished cold fits of more than twice this many rows start from a subsample's fit
+MAX_ABS_INPUT = 1e6  # fit refuses |obs|, |act| beyond this; predict clamps query coordinates to ±10 x this
 
 
 def loo_terms(
@@ -123,94 +81,57 @@ def loo_terms(
     log_s: torch.Tensor,
     qidx: torch.Tensor,
     *,
-    native: bool,
+    backend: BackendName = "auto",
     threads: int = 1,
-    active: torch.Tensor | None = None,
-    layout: Layout | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Leave-one-out prediction of rows ``qidx [E, M]`` (-1 = unused) and its Jacobian in ``log s``.
 
     ``x [E, N, 3]``, ``y [E, N, 2]`` with valid rows first (``lengths [E]``), ``log_s [E, P, 3]``;
     returns ``yhat [E, M, 2]`` and ``d yhat / d log s`` ``[E, M, 2, 3]`` (for ``P = 2``, output o's
-    row is its derivative in ``log_s[:, o]``). ``active [E, P]`` bool: the native kernel may skip
-    the other groups (their entries are then meaningless). ``layout``: the centres already sorted for
-    the native kernel (:func:`~._kernel_native.sorted_layout`); computed here when not given.
+    row is its derivative in ``log_s[:, o]``), in ``x``'s dtype, computed by ``backend``.
 
     >>> x = torch.tensor([[[0.0, 0, 0], [1.0, 0, 0], [3.0, 0, 0]]])
     >>> y = torch.tensor([[[0.0, 0], [1.0, 0], [3.0, 0]]])
-    >>> yhat, _ = loo_terms(x, y, torch.tensor([3]), torch.zeros(1, 1, 3), torch.tensor([[0]]), native=False)
+    >>> yhat, _ = loo_terms(x, y, torch.tensor([3]), torch.zeros(1, 1, 3), torch.tensor([[0]]), backend="torch")
     >>> round(yhat[0, 0, 0].item(), 4)  # (e^-1 * 1 + e^-9 * 3) / (e^-1 + e^-9)
     1.0007
     """
-    if native:
-        if layout is None:
-            valid = torch.arange(x.shape[1])[None, :] < lengths[:, None]
-            var = masked_mean_std(x, valid)[1].squeeze(1) ** 2
-            layout = sorted_layout(x, y, lengths, sort_dim(log_s.exp(), var))
-        sq = torch.where(qidx >= 0, layout.rank.gather(1, qidx.clamp_min(0)), -1)
-        return nw_loo(sq, layout.xt, layout.yt, lengths, log_s.exp(), threads=threads, active=active)
-    q = x.gather(1, qidx.clamp_min(0)[..., None].expand(-1, -1, x.shape[-1]))
-    yhat, jac = _torch_terms(q, qidx, x, y, lengths, log_s, need_jac=True)
-    assert jac is not None
+    valid = torch.arange(x.shape[1])[None, :] < lengths[:, None]
+    var = masked_mean_std(x.double(), valid)[1].squeeze(1) ** 2
+    layout = sorted_layout(x, y, lengths, sort_dim(log_s.exp(), var.to(log_s.dtype)), x.dtype)
+    sq = torch.where(qidx >= 0, layout.rank.gather(1, qidx.clamp_min(0)), -1)
+    yhat, jac, _ = backends.get(backend).loo(sq, layout.xt, layout.yt, lengths, log_s.exp().to(x.dtype),
+                                             threads=threads)
     return yhat, jac
 
 
 _PAIR_INDEX = torch.tensor([[0, 1, 2], [1, 3, 4], [2, 4, 5]])
 
 
-def _loss_grad_hess(
-    yhat: torch.Tensor, jac: torch.Tensor, hess: torch.Tensor, target: torch.Tensor, row_ok: torch.Tensor, p: int
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Like :func:`_loss_and_grad`, plus the Hessian ``[E, P, 3, 3]`` from ``hess [E, M, 2, 6]`` (d² yhat)."""
-    r = (yhat - target) * row_ok[..., None]
-    jac = jac * row_ok[..., None, None]
-    h2 = hess[..., _PAIR_INDEX]  # [E, M, 2, 3, 3]
-    count = row_ok.sum(1).clamp_min(1).to(r.dtype)  # [E]
-    if p == 1:
-        f = (r**2).sum((1, 2)) / (2 * count)
-        g = torch.einsum("emo,emod->ed", r, jac) / count[:, None]
-        h = (torch.einsum("emod,emoc->edc", jac, jac) + torch.einsum("emo,emodc->edc", r, h2)) / count[:, None, None]
-        return f[:, None], g[:, None, :], h[:, None]
-    f = (r**2).sum(1) / count[:, None]
-    g = 2 * torch.einsum("emo,emod->eod", r, jac) / count[:, None, None]
-    h = 2 * (torch.einsum("emod,emoc->eodc", jac, jac) + torch.einsum("emo,emodc->eodc", r, h2))
-    return f, g, h / count[:, None, None, None]
-
-
-def _loss_and_grad(
-    yhat: torch.Tensor, jac: torch.Tensor, target: torch.Tensor, row_ok: torch.Tensor, p: int
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Mean squared LOO error per (experiment, Σ⁻¹ group) ``[E, P]`` and its gradient ``[E, P, 3]``."""
-    r = (yhat - target) * row_ok[..., None]
-    count = row_ok.sum(1).clamp_min(1).to(r.dtype)  # [E]
-    if p == 1:
-        f = (r**2).sum((1, 2)) / (2 * count)
-        g = torch.einsum("emo,emod->ed", r, jac) / count[:, None]
-        return f[:, None], g[:, None, :]
-    f = (r**2).sum(1) / count[:, None]
-    g = 2 * torch.einsum("emo,emod->eod", r, jac) / count[:, None, None]
-    return f, g
-
-
 @register("kernel")
-class KernelRegressor:
-    """Eq. 1 kernel regression with Σ⁻¹ = diag(s) learned by leave-one-out gradient descent.
+class KernelRegressor(nn.Module):
+    """Eq. 1 kernel regression with Σ⁻¹ = diag(s) learned by leave-one-out cross-validation.
 
     Args:
         per_output: False (the source): one Σ⁻¹ for both action dimensions, ``inv_bandwidth [3]``;
             True: one per action dimension, ``inv_bandwidth [2, 3]`` (leading ``E`` after a batched fit).
-        max_iter: Newton (native) or BFGS (torch) iterations per fit phase.
-        tol: stop when ``max |d loss / d log s| <= tol * loss`` (a native fit with a float64 polish runs
-            its float32 phase to ``max(tol, 1e-3)`` and the polish to ``min(tol, 1e-10)``).
+        max_iter: Newton iterations per fit phase.
+        tol: stop when ``max |d loss / d log s| <= tol * loss`` (a fit with a float64 polish runs its first
+            phase to ``max(tol, 1e-3)`` and the polish to ``min(tol, 1e-10)``).
         max_loo_queries: experiments with more valid rows than this fit on a uniformly sampled subset of
             this many query rows (drawn once per fit; every valid row stays a kernel centre, the query's
             own row excluded), an unbiased estimate of the full LOO error and its gradient.
             ``None``: always the full LOO error.
         inv_bandwidth_bounds: bounds on ``s_d · var(z_d)`` (so in units of the data's spread); keeps an
             irrelevant input's s from collapsing to 0 and a repeated point's from exploding.
-        backend: ``"auto"`` (C++ kernel for float32 when it builds, else torch), ``"native"``, ``"torch"``.
-        num_threads: threads of the C++ kernel (default ``torch.get_num_threads()``).
+        backend: ``"auto"`` (``native`` where the C++ kernel builds, else ``numba``, else ``torch``),
+            ``"native"``, ``"numba"`` or ``"torch"``; all give the same numbers to float rounding.
+        num_threads: threads of the compiled kernels (default ``torch.get_num_threads()``).
         seed: keys the counter-based hash that samples the LOO query rows (with the experiment's row count).
+
+    Parameter ``log_inv_bandwidth [E, P, 3]`` (``P = 1`` shared, 2 per output; ``None`` before a fit):
+    log Σ⁻¹. Inputs beyond ``±MAX_ABS_INPUT`` (1e6) are refused by ``fit``; ``predict`` clamps query
+    coordinates to ``±10 · MAX_ABS_INPUT``, so every finite input gives finite outputs.
 
     Shapes: ``fit(obs [N, 3], act [N, 2])`` then ``predict([B, 3]) -> [B, 2]``; or batched
     ``fit(obs [E, N, 3], act [E, N, 2], lengths=[E])`` (or ``mask=[E, N]``, or a Dataset) then
@@ -220,11 +141,16 @@ class KernelRegressor:
     >>> obs, act = positioning_like_data(200, generator=torch.Generator().manual_seed(0))
     >>> reg = KernelRegressor()
     >>> report = reg.fit(obs, act)
-    >>> reg.inv_bandwidth.shape, reg.predict(obs[:4]).shape
-    (torch.Size([3]), torch.Size([4, 2]))
+    >>> reg.inv_bandwidth.shape, reg.predict(obs[:4]).shape, reg.log_inv_bandwidth.shape
+    (torch.Size([3]), torch.Size([4, 2]), torch.Size([1, 1, 3]))
     >>> abs(reg.loocv_mse(obs, act) - report.loocv_mse) < 1e-5
     True
+    >>> reg.loo_mse(obs, act).sum().backward()  # per-output LOO-MSE [2], differentiable in log Σ⁻¹
+    >>> reg.log_inv_bandwidth.grad.shape
+    torch.Size([1, 1, 3])
     """
+
+    log_inv_bandwidth: nn.Parameter | None
 
     def __init__(
         self,
@@ -234,33 +160,46 @@ class KernelRegressor:
         tol: float = 1e-5,
         max_loo_queries: int | None = 4096,
         inv_bandwidth_bounds: tuple[float, float] = (1e-12, 1e6),
-        backend: Literal["auto", "native", "torch"] = "auto",
+        backend: BackendName = "auto",
         num_threads: int | None = None,
         seed: int = 0,
     ) -> None:
-        if backend not in ("auto", "native", "torch"):
-            raise ValueError(f"backend must be 'auto', 'native' or 'torch', got {backend!r}")
-        if max_loo_queries is not None and max_loo_queries < 1:
-            raise ValueError(f"max_loo_queries must be >= 1 or None, got {max_loo_queries}")
-        lo, hi = inv_bandwidth_bounds
-        if not 0 < lo < hi:
-            raise ValueError(f"inv_bandwidth_bounds must satisfy 0 < low < high, got {inv_bandwidth_bounds}")
-        self.per_output = bool(per_output)
-        self.max_iter = int(max_iter)
-        self.tol = float(tol)
-        self.max_loo_queries = max_loo_queries
-        self.inv_bandwidth_bounds = (float(lo), float(hi))
-        self.backend = backend
-        self.num_threads = num_threads
-        self.seed = int(seed)
-        self._loo_draws = 0  # loocv_mse(max_queries=...) samples drawn (fits hash their own, draw 0)
-        self._log_s: torch.Tensor | None = None  # [E, P, 3]
+        super().__init__()
+        self._configure(per_output=per_output, max_iter=max_iter, tol=tol, max_loo_queries=max_loo_queries,
+                        inv_bandwidth_bounds=inv_bandwidth_bounds, backend=backend, num_threads=num_threads,
+                        seed=seed)
+        self.register_parameter("log_inv_bandwidth", None)
+        self._loo_draws = 0  # loocv_mse / loo_mse(max_queries=...) samples drawn (fits hash their own, draw 0)
         self._x: torch.Tensor | None = None  # [E, N, 3], valid rows first
         self._y: torch.Tensor | None = None  # [E, N, 2]
         self._len: torch.Tensor | None = None  # [E]
         self._batched = False
-        self._centres: tuple[torch.Tensor, torch.Tensor, Layout | None] | None = None
+        self._centres: tuple[Any, torch.Tensor, Layout] | None = None  # (key, ymean, layout) for predict
         self._fit_threads: int | None = None  # the caller's torch thread count, kept for the kernel
+
+    def _configure(
+        self, *, per_output: bool, max_iter: int, tol: float, max_loo_queries: int | None,
+        inv_bandwidth_bounds: tuple[float, float], backend: BackendName, num_threads: int | None, seed: int,
+    ) -> None:
+        if backend not in ("auto", "native", "numba", "torch"):
+            raise ValueError(f"backend must be 'auto', 'native', 'numba' or 'torch', got {backend!r}")
+        if max_loo_queries is not None and int(max_loo_queries) < 1:
+            raise ValueError(f"max_loo_queries must be >= 1 or None, got {max_loo_queries}")
+        lo, hi = (float(v) for v in inv_bandwidth_bounds)
+        if not 0 < lo < hi < float("inf"):
+            raise ValueError(f"inv_bandwidth_bounds must satisfy 0 < low < high, got {inv_bandwidth_bounds}")
+        if int(max_iter) < 0 or not 0 <= float(tol) < float("inf"):
+            raise ValueError(f"max_iter must be >= 0 and tol finite and >= 0, got {max_iter}, {tol}")
+        if num_threads is not None and int(num_threads) < 1:
+            raise ValueError(f"num_threads must be >= 1 or None, got {num_threads}")
+        self.per_output = bool(per_output)
+        self.max_iter = int(max_iter)
+        self.tol = float(tol)
+        self.max_loo_queries = None if max_loo_queries is None else int(max_loo_queries)
+        self.inv_bandwidth_bounds = (lo, hi)
+        self.backend: BackendName = backend
+        self.num_threads = None if num_threads is None else int(num_threads)
+        self.seed = int(seed)
 
     # ------------------------------------------------------------------ helpers
     @property
@@ -270,13 +209,8 @@ class KernelRegressor:
     def _threads(self) -> int:
         return int(self.num_threads or self._fit_threads or torch.get_num_threads())
 
-    def _use_native(self, dtype: torch.dtype) -> bool:
-        if self.backend == "torch":
-            return False
-        ok = dtype == torch.float32 and library() is not None
-        if self.backend == "native" and not ok:
-            raise RuntimeError("backend='native' needs float32 data and a working C++ compiler")
-        return ok
+    def _kernels(self) -> backends.Backend:
+        return backends.get(self.backend)
 
     @staticmethod
     def _compact(obs: torch.Tensor, act: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, ...]:
@@ -290,28 +224,20 @@ class KernelRegressor:
         inp = fit_inputs(obs, act, lengths=lengths, mask=mask, dtype=None)
         if inp.obs.shape[-1] != 3 or inp.act.shape[-1] != 2:
             raise ValueError(f"KernelRegressor expects obs [.., 3] and act [.., 2], got {tuple(inp.obs.shape)}")
+        if bool((inp.obs.abs() > MAX_ABS_INPUT).any() or (inp.act.abs() > MAX_ABS_INPUT).any()):
+            raise ValueError(f"KernelRegressor needs |obs| and |act| <= {MAX_ABS_INPUT:g} (rescale the data)")
         x, y, n = self._compact(inp.obs, inp.act, inp.mask)
         return x, y, n, torch.tensor(inp.batched)
 
-    def _loo(
-        self,
-        x: torch.Tensor,
-        y: torch.Tensor,
-        n: torch.Tensor,
-        log_s: torch.Tensor,
-        qidx: torch.Tensor,
-        native: bool,
-        active: torch.Tensor | None = None,
-        layout: Layout | None = None,
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """LOO loss ``[E, P]`` and gradient ``[E, P, 3]``, float64 (y centred; ``active [E, P]`` optional)."""
-        yhat, jac = loo_terms(
-            x, y, n, log_s, qidx, native=native, threads=self._threads(), active=active, layout=layout
-        )
-        # residuals and sums in float64: the line search compares losses that differ in the 8th digit
-        target = y.gather(1, qidx.clamp_min(0)[..., None].expand(-1, -1, 2)).double()
-        row_ok = (qidx >= 0) & (n[:, None] >= 2)
-        return _loss_and_grad(yhat.double(), jac.double(), target, row_ok, log_s.shape[1])
+    def _set_log_s(self, log_s: torch.Tensor) -> None:
+        """Store log Σ⁻¹; in place when the shape and dtype are unchanged, so an optimizer keeps its parameter."""
+        p = self.log_inv_bandwidth
+        if p is not None and p.shape == log_s.shape and p.dtype == log_s.dtype:
+            with torch.no_grad():
+                p.copy_(log_s)
+        else:
+            self.log_inv_bandwidth = nn.Parameter(log_s.detach().clone())
+        self._centres = None
 
     def _query_rows(self, n: torch.Tensor, max_rows: int, limit: int | None, draw: int = 0) -> torch.Tensor:
         """``qidx [E, M]``: each experiment's valid rows in order, or — where it has more than ``limit`` — a
@@ -343,40 +269,30 @@ class KernelRegressor:
         lo: torch.Tensor,
         hi: torch.Tensor,
         *,
-        native: bool,
+        kern: backends.Backend,
         sampled: torch.Tensor,
         prefit: bool = False,
         y_exact: torch.Tensor | None = None,
     ) -> tuple[MinimizeResult, MinimizeResult | None, int, torch.Tensor]:
         """Minimise the LOO error over ``log s`` from ``theta0 [E, P, 3]`` within ``[lo, hi]``.
 
-        Native: Newton with the exact Hessian on the float32 kernel, then (full LOO with at most
-        ``_POLISH_PAIRS`` kernel pairs) a float64 Newton polish to the float64 optimum; ``prefit``:
-        start from a fit on a subsample (:meth:`_prefit`) where that has fewer rows. Torch: BFGS.
-        ``sampled [E]``: experiments whose LOO is estimated on a sample of query rows (never polished).
-        Every choice is made per experiment (whether to polish, to prefit, the tolerance), so an
-        experiment's fit depends on its own data only. Returns the float32 (or BFGS) result, the polish's
-        (or None), the subsample fit's evaluations and ``polished [E·P]``.
+        Newton with the exact Hessian on the data's dtype, then (full LOO with at most ``_POLISH_PAIRS``
+        kernel pairs) a float64 Newton polish to the float64 optimum; ``prefit``: start from a fit on a
+        subsample (:meth:`_prefit`) where that has fewer rows. ``sampled [E]``: experiments whose LOO is
+        estimated on a sample of query rows (never polished). Every choice is made per experiment (whether
+        to polish, to prefit, the tolerance), so an experiment's fit depends on its own data only. Returns
+        the first phase's result, the polish's (or None), the subsample fit's evaluations and
+        ``polished [E·P]``.
         """
         e, nmax, _ = x.shape
         p = self._groups
-        dt = x.dtype
         q0 = theta0.reshape(e * p, 3).double()
         lo2, hi2 = lo.reshape(e * p, 3).double(), hi.reshape(e * p, 3).double()
-        if not native:
-
-            def objective(theta: torch.Tensor, active: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-                f, g = self._loo(x, yc, n, theta.view(e, p, 3).to(dt), qidx, False)
-                return f.reshape(e * p), g.reshape(e * p, 3)
-
-            none = torch.zeros(e * p, dtype=torch.bool)
-            return minimize_bfgs(objective, q0, lo2, hi2, max_iter=self.max_iter, tol=self.tol), None, 0, none
-
-        # the float64 polish sees the data exactly (y centred in float64, not float32-rounded)
+        # the float64 polish sees the data exactly (y centred in float64, not rounded to the data's dtype)
         valid = torch.arange(nmax)[None, :] < n[:, None]
         y64 = yc.double() if y_exact is None else y_exact.double()
         y64 = torch.where(valid[..., None], y64 - masked_mean_std(y64, valid)[0], torch.zeros((), dtype=torch.float64))
-        data = {torch.float32: (x, yc), torch.float64: (x.double(), y64)}
+        data = {x.dtype: (x, yc), torch.float64: (x.double(), y64)}
         row_ok = (qidx >= 0) & (n[:, None] >= 2)
         count = row_ok.sum(1).clamp_min(1).double()[:, None]  # [E, 1]
         threads = self._threads()
@@ -394,9 +310,9 @@ class KernelRegressor:
                     sq = torch.where(qidx >= 0, lay.rank.gather(1, qidx.clamp_min(0)), -1)
                     layouts[key] = (lay, sq)
                 lay, sq = layouts[key]
-                sums = torch.empty(e, p, 10, dtype=torch.float64)
-                nw_loo_hess(sq, lay.xt, lay.yt, n, s.to(kdt), threads=threads, active=active.view(e, p), sums=sums)
-                # per group: Σ r², Σ r J, Σ (J Jᵀ + r H) over rows and the group's outputs (see _loss_grad_hess)
+                sq = torch.where(row_ok, sq, -1)
+                sums = kern.loss_sums(sq, lay.xt, lay.yt, n, s.to(kdt), threads=threads, active=active.view(e, p))
+                # per group: Σ r², Σ r J, Σ (J Jᵀ + r H) over rows and the group's outputs
                 scale = (0.5 if p == 1 else 1.0) / count
                 f = sums[..., 0] * scale
                 g = sums[..., 1:4] * (2 * scale)[..., None]
@@ -411,13 +327,13 @@ class KernelRegressor:
         prefit_evals = 0
         do_prefit = polish_e & (n > 2 * _PREFIT_ROWS) if prefit else torch.zeros(e, dtype=torch.bool)
         if bool(do_prefit.any()):
-            start, prefit_evals = self._prefit(x, yc, n, var, theta0, lo, hi)
+            start, prefit_evals = self._prefit(x, yc, n, var, theta0, lo, hi, kern)
             start = torch.minimum(torch.maximum(start.reshape(e * p, 3).double(), lo2), hi2)
             q0 = torch.where(do_prefit.repeat_interleave(p)[:, None], start, q0)
-        # with a polish to follow, the float32 phase only has to land in the optimum's quadratic basin
+        # with a polish to follow, the first phase only has to land in the optimum's quadratic basin
         tol32 = torch.where(polish, max(self.tol, 1e-3), self.tol).double()
         res = minimize_newton(
-            make_objective(torch.float32), q0, lo2, hi2, max_iter=self.max_iter, tol=tol32, max_step=_MAX_STEP
+            make_objective(x.dtype), q0, lo2, hi2, max_iter=self.max_iter, tol=tol32, max_step=_MAX_STEP
         )
         if not bool(polish.any()):
             return res, None, prefit_evals, polish
@@ -436,8 +352,9 @@ class KernelRegressor:
         theta0: torch.Tensor,
         lo: torch.Tensor,
         hi: torch.Tensor,
+        kern: backends.Backend,
     ) -> tuple[torch.Tensor, int]:
-        """A starting ``log s [E, P, 3]`` from a loose float32 fit on an evenly strided subsample.
+        """A starting ``log s [E, P, 3]`` from a loose fit on an evenly strided subsample.
 
         Experiments with more than ``2 · _PREFIT_ROWS`` rows use ``_PREFIT_ROWS`` of them (rows
         ``⌊k n / m⌋``, so each experiment's subsample depends only on its own data), the others all rows;
@@ -456,7 +373,7 @@ class KernelRegressor:
         qidx = torch.where(k < m[:, None], k, -1).expand(e, width)
         tol, self.tol = self.tol, 1e-2
         try:
-            res, _, _, _ = self._minimise(xs, ys, m, var, qidx, theta0, lo, hi, native=True,
+            res, _, _, _ = self._minimise(xs, ys, m, var, qidx, theta0, lo, hi, kern=kern,
                                           sampled=torch.ones(e, dtype=torch.bool))
         finally:
             self.tol = tol
@@ -474,6 +391,9 @@ class KernelRegressor:
     ) -> FitReport:
         """Store D and learn Σ⁻¹ by minimising the leave-one-out squared error (warm-started).
 
+        A batched, box-bounded Newton method (second order: the exact Hessian of the LOO error in
+        ``log s``), the same on every backend; see the module doc.
+
         Args:
             obs: ``[N, 3]``, ``[E, N, 3]``, or a Dataset (``.observation``, ``.action``, ``.length``).
             act: ``[N, 2]`` or ``[E, N, 2]``.
@@ -484,9 +404,8 @@ class KernelRegressor:
             squared error at the fitted Σ⁻¹ (a float, or ``[E]`` when batched; NaN for an experiment
             with fewer than 2 rows). ``extra``: ``inv_bandwidth``, ``sampled_queries`` (rows per
             experiment the LOO was estimated on, or None), ``converged [E]``, ``evaluations`` (full-data
-            objective evaluations, float32 and float64), ``float64_polish`` / ``float64_evaluations``
-            (the native fit's float64 Newton polish), ``prefit_evaluations`` (on the subsample a cold
-            native fit starts from), ``backend``.
+            objective evaluations, both phases), ``float64_polish`` / ``float64_evaluations`` (the float64
+            Newton polish), ``prefit_evaluations`` (on the subsample a cold fit starts from), ``backend``.
 
         >>> reg = KernelRegressor(per_output=True)
         >>> obs, act = torch.rand(3, 50, 3, generator=torch.Generator().manual_seed(0)), torch.rand(3, 50, 2)
@@ -498,7 +417,7 @@ class KernelRegressor:
         e, nmax, _ = x.shape
         p = self._groups
         dt = x.dtype
-        native = self._use_native(dt)
+        kern = self._kernels()
         valid = torch.arange(nmax)[None, :] < n[:, None]
         _, std = masked_mean_std(x, valid)
         var = std.squeeze(1) ** 2  # [E, 3]
@@ -507,10 +426,11 @@ class KernelRegressor:
 
         lo = torch.log(self.inv_bandwidth_bounds[0] / var)[:, None, :].expand(e, p, 3)
         hi = torch.log(self.inv_bandwidth_bounds[1] / var)[:, None, :].expand(e, p, 3)
-        cold = not (self._log_s is not None and tuple(self._log_s.shape) == (e, p, 3))
+        prev = self.log_inv_bandwidth
+        cold = not (prev is not None and tuple(prev.shape) == (e, p, 3))
         if not cold:
-            assert self._log_s is not None
-            theta0 = self._log_s.to(dt)
+            assert prev is not None
+            theta0 = prev.detach().to(dt)
         else:  # normal-reference bandwidth (what statsmodels starts cv_ls from): h = 1.06 σ n^(-1/7)
             h = 1.06 * std.squeeze(1) * n.clamp_min(1).to(dt)[:, None] ** (-1.0 / 7.0)
             theta0 = torch.log(0.5 / h**2)[:, None, :].expand(e, p, 3)
@@ -520,9 +440,10 @@ class KernelRegressor:
 
         self._fit_threads = torch.get_num_threads()
         try:
-            with intra_op_threads(1) if native else contextlib.nullcontext():
+            compiled = kern.name != "torch"
+            with torch.no_grad(), intra_op_threads(1) if compiled else contextlib.nullcontext():
                 res, polish, prefit_evals, polished = self._minimise(
-                    x, yc, n, var, qidx, theta0, lo, hi, native=native, sampled=sampled, prefit=cold, y_exact=y
+                    x, yc, n, var, qidx, theta0, lo, hi, kern=kern, sampled=sampled, prefit=cold, y_exact=y
                 )
         finally:
             self._fit_threads = None
@@ -534,10 +455,9 @@ class KernelRegressor:
             converged = torch.where(polished, converged | polish.converged, converged)
             res = type(res)(torch.where(polished[:, None], polish.x, res.x), torch.where(polished, polish.f, res.f),
                             converged, iterations, evaluations)
-        self._log_s = res.x.view(e, p, 3).to(dt)
+        self._set_log_s(res.x.view(e, p, 3).to(dt))
         self._x, self._y, self._len = x, y, n
         self._batched = bool(batched)
-        self._centres = None
         per_exp = res.f.view(e, p).mean(1).to(dt)
         per_exp = torch.where(n >= 2, per_exp, torch.full((), float("nan"), dtype=dt))
         loocv: float | torch.Tensor = per_exp if self._batched else float(per_exp[0])
@@ -553,52 +473,89 @@ class KernelRegressor:
                 "float64_polish": polish is not None,
                 "float64_evaluations": 0 if polish is None else polish.evaluations,
                 "prefit_evaluations": prefit_evals,
-                "backend": "native" if native else "torch",
+                "backend": kern.name,
             },
         )
 
-    def _require_fit(self) -> None:
-        if self._log_s is None or self._x is None:
+    def _require_fit(self) -> torch.Tensor:
+        if self.log_inv_bandwidth is None or self._x is None:
             raise RuntimeError("KernelRegressor is not fitted: call fit() or load_state_dict() first")
+        return self.log_inv_bandwidth
 
     @property
     def inv_bandwidth(self) -> torch.Tensor:
         """The diagonal s of Σ⁻¹: ``[3]`` shared / ``[2, 3]`` per output; leading ``E`` when batched."""
-        self._require_fit()
-        assert self._log_s is not None
-        s = self._log_s.exp()
+        s = self._require_fit().detach().exp()
         s = s[:, 0] if not self.per_output else s
         return s if self._batched else s[0]
+
+    def _predict_centres(self) -> tuple[torch.Tensor, Layout]:
+        """``ymean [E, 1, 2]`` and the centred, sorted centres, cached until D or log Σ⁻¹ changes."""
+        log_s = self._require_fit()
+        assert self._x is not None and self._y is not None and self._len is not None
+        key = (id(log_s), log_s._version)
+        if self._centres is None or self._centres[0] != key:
+            valid = torch.arange(self._x.shape[1])[None, :] < self._len[:, None]
+            ymean, _ = masked_mean_std(self._y, valid)
+            yc = torch.where(valid[..., None], self._y - ymean, torch.zeros((), dtype=self._y.dtype))
+            var = masked_mean_std(self._x, valid)[1].squeeze(1) ** 2
+            dims = sort_dim(log_s.detach().exp().to(var.dtype), var)
+            self._centres = (key, ymean, sorted_layout(self._x, yc, self._len, dims, self._x.dtype))
+        return self._centres[1], self._centres[2]
 
     def predict(self, obs: torch.Tensor) -> torch.Tensor:
         """Eq. 1 actions for observations ``[B, 3]`` (unbatched fit) or ``[E, B, 3]`` (batched) -> ``[.., 2]``.
 
+        Differentiable with respect to ``obs`` and ``log_inv_bandwidth`` (a fused kernel computes the
+        derivatives with the values when either requires grad).
+
         >>> reg = KernelRegressor()
         >>> _ = reg.fit(torch.tensor([[0.0, 0, 0], [1.0, 0, 0], [2.0, 1, 0]]), torch.tensor([[0.0, 1], [1.0, 0], [2.0, 2]]))
-        >>> reg.predict(torch.tensor([[1e6, 0.0, 0.0]]))  # far from every point: the nearest point's action
-        tensor([[2., 2.]])
+        >>> reg.predict(torch.tensor([[1e6, 0.0, 0.0]])).tolist()  # far from every point: the nearest point's action
+        [[2.0, 2.0]]
         """
-        self._require_fit()
-        assert self._x is not None and self._y is not None and self._len is not None and self._log_s is not None
+        log_s = self._require_fit()
+        assert self._x is not None and self._len is not None
         e = self._x.shape[0]
         q = query_inputs(obs, batched=self._batched, num_experiments=e, obs_dim=3, dtype=self._x.dtype)
-        native = self._use_native(self._x.dtype)
-        if self._centres is None:
-            valid = torch.arange(self._x.shape[1])[None, :] < self._len[:, None]
-            ymean, _ = masked_mean_std(self._y, valid)
-            yc = torch.where(valid[..., None], self._y - ymean, torch.zeros((), dtype=self._y.dtype))
-            layout = None
-            if native:
-                var = masked_mean_std(self._x, valid)[1].squeeze(1) ** 2
-                layout = sorted_layout(self._x, yc, self._len, sort_dim(self._log_s.exp(), var))
-            self._centres = (yc, ymean, layout)
-        yc, ymean, layout = self._centres
-        if native and layout is not None:
-            out = nw_predict(q, layout.xt, layout.yt, self._len, self._log_s.exp(), threads=self._threads())
-        else:
-            out, _ = _torch_terms(q, None, self._x, yc, self._len, self._log_s, need_jac=False)
-        out = out.to(self._x.dtype) + ymean
+        q = q.clamp(-10 * MAX_ABS_INPUT, 10 * MAX_ABS_INPUT)
+        ymean, layout = self._predict_centres()
+        out = autograd.predict(q, log_s, layout.xt, layout.yt, self._len, self._kernels(), threads=self._threads())
+        out = out + ymean
         return out if self._batched else out[0]
+
+    forward = predict
+
+    def loo_mse(
+        self,
+        obs: Any,
+        act: torch.Tensor | None = None,
+        *,
+        lengths: torch.Tensor | None = None,
+        mask: torch.Tensor | None = None,
+        max_queries: int | None = None,
+    ) -> torch.Tensor:
+        """Per-output leave-one-out MSE of eq. 1 on ``(obs, act)`` at the current Σ⁻¹, differentiable in
+        ``log_inv_bandwidth``: ``[2]`` (unbatched) or ``[E, 2]`` (NaN for an experiment with < 2 rows).
+
+        Same inputs as :meth:`fit` (the batch size must match the fit). ``max_queries``: estimate it on
+        a uniform sample of that many rows per experiment (unbiased); default all rows.
+        """
+        log_s = self._require_fit()
+        x, y, n, batched = self._prepare(obs, act, lengths, mask)
+        e = x.shape[0]
+        if e != log_s.shape[0]:
+            raise ValueError(f"loo_mse got {e} experiments, the fit has {log_s.shape[0]}")
+        valid = torch.arange(x.shape[1])[None, :] < n[:, None]
+        ymean, std = masked_mean_std(y, valid)
+        yc = torch.where(valid[..., None], y - ymean, torch.zeros((), dtype=x.dtype))
+        self._loo_draws += 1  # each call draws a new sample (fits use draw 0)
+        qidx = self._query_rows(n, x.shape[1], max_queries, draw=self._loo_draws)
+        var = masked_mean_std(x, valid)[1].squeeze(1) ** 2
+        lay = sorted_layout(x, yc, n, sort_dim(log_s.detach().exp().to(x.dtype), var), x.dtype)
+        sq = torch.where(qidx >= 0, lay.rank.gather(1, qidx.clamp_min(0)), -1)
+        mse = autograd.loo_mse(log_s, sq, lay.xt, lay.yt, n, self._kernels(), threads=self._threads())
+        return mse if bool(batched) else mse[0]
 
     def loocv_mse(
         self,
@@ -609,32 +566,13 @@ class KernelRegressor:
         mask: torch.Tensor | None = None,
         max_queries: int | None = None,
     ) -> float | torch.Tensor:
-        """The leave-one-out mean squared error of eq. 1 on ``(obs, act)`` at the current Σ⁻¹.
+        """:meth:`loo_mse` averaged over the two outputs, detached: a float (unbatched) or ``[E]``."""
+        with torch.no_grad():
+            mse = self.loo_mse(obs, act, lengths=lengths, mask=mask, max_queries=max_queries).mean(-1)
+        return mse if mse.dim() else float(mse)
 
-        Same inputs as :meth:`fit` (the batch size must match the fit). ``max_queries``: estimate it on
-        a uniform sample of that many rows per experiment (unbiased); default all rows.
-        Returns a float (unbatched) or ``[E]``.
-        """
-        self._require_fit()
-        assert self._log_s is not None
-        x, y, n, batched = self._prepare(obs, act, lengths, mask)
-        e = x.shape[0]
-        if e != self._log_s.shape[0]:
-            raise ValueError(f"loocv_mse got {e} experiments, the fit has {self._log_s.shape[0]}")
-        valid = torch.arange(x.shape[1])[None, :] < n[:, None]
-        ymean, _ = masked_mean_std(y, valid)
-        yc = torch.where(valid[..., None], y - ymean, torch.zeros((), dtype=x.dtype))
-        self._loo_draws += 1  # each call draws a new sample (fits use draw 0)
-        qidx = self._query_rows(n, x.shape[1], max_queries, draw=self._loo_draws)
-        f, _ = self._loo(x, yc, n, self._log_s.to(x.dtype), qidx, self._use_native(x.dtype))
-        per_exp = torch.where(n >= 2, f.mean(1).to(x.dtype), torch.full((), float("nan"), dtype=x.dtype))
-        return per_exp if bool(batched) else float(per_exp[0])
-
-    def state_dict(self) -> dict[str, Any]:
-        """Config plus tensors (Σ⁻¹ and the fitted data, so ``predict`` works after loading). A fit's sampled
-        LOO rows are hashed from (seed, row count), so a re-fit after loading draws what it would have drawn;
-        ``loo_draws`` keeps :meth:`loocv_mse`'s sample counter."""
-        config = {
+    def _config(self) -> dict[str, Any]:
+        return {
             "per_output": self.per_output,
             "max_iter": self.max_iter,
             "tol": self.tol,
@@ -644,29 +582,77 @@ class KernelRegressor:
             "num_threads": self.num_threads,
             "seed": self.seed,
         }
-        state: dict[str, Any] = {"kind": "kernel", "config": config, "batched": self._batched,
+
+    def state_dict(self, *args: Any, **kwargs: Any) -> dict[str, Any]:  # type: ignore[override]
+        """Config plus tensors (log Σ⁻¹ and the fitted data, so ``predict`` works after loading). A fit's
+        sampled LOO rows are hashed from (seed, row count), so a re-fit after loading draws what it would
+        have drawn; ``loo_draws`` keeps :meth:`loocv_mse`'s sample counter."""
+        state: dict[str, Any] = {"kind": "kernel", "config": self._config(), "batched": self._batched,
                                  "loo_draws": self._loo_draws}
-        if self._log_s is not None:
-            state.update(log_s=self._log_s.clone(), obs=self._x, act=self._y, lengths=self._len)
+        if self.log_inv_bandwidth is not None:
+            state.update(log_s=self.log_inv_bandwidth.detach().clone(), obs=self._x, act=self._y, lengths=self._len)
         return state
 
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Restore what :meth:`state_dict` saved; a malformed state is refused with a ``ValueError``."""
-        if state.get("kind") != "kernel" or "config" not in state:
+    def load_state_dict(self, state: dict[str, Any], *args: Any, **kwargs: Any) -> None:  # type: ignore[override]
+        """Restore what :meth:`state_dict` saved. Everything is checked first (config, tensor shapes and
+        dtypes, lengths within the data, finite values in range); a malformed state is refused with a
+        one-line ``ValueError`` and leaves the regressor as it was."""
+        if not isinstance(state, dict) or state.get("kind") != "kernel" or not isinstance(state.get("config"), dict):
             raise ValueError("not a KernelRegressor state_dict")
         cfg = dict(state["config"])
-        cfg["inv_bandwidth_bounds"] = tuple(cfg["inv_bandwidth_bounds"])
-        self.__init__(**cfg)  # type: ignore[misc]
-        self._batched = bool(state["batched"])
-        self._loo_draws = int(state.get("loo_draws", 0))  # (a "generator" entry of older states is unused)
-        if "log_s" in state:
-            log_s, x, y, n = (torch.as_tensor(state[k]) for k in ("log_s", "obs", "act", "lengths"))
-            e = x.shape[0]
-            if (
-                tuple(log_s.shape) != (e, self._groups, 3)
-                or x.dim() != 3
-                or tuple(y.shape) != (*x.shape[:2], 2)
-                or tuple(n.shape) != (e,)
-            ):
-                raise ValueError("KernelRegressor state_dict tensors have inconsistent shapes")
-            self._log_s, self._x, self._y, self._len = log_s.clone(), x.clone(), y.clone(), n.clone().long()
+        known = set(self._config())
+        if set(cfg) != known:
+            raise ValueError(f"KernelRegressor state_dict config keys {sorted(cfg)} != {sorted(known)}")
+        try:
+            cfg["inv_bandwidth_bounds"] = tuple(cfg["inv_bandwidth_bounds"])
+            probe = KernelRegressor.__new__(KernelRegressor)
+            KernelRegressor._configure(probe, **cfg)  # validates without touching self
+        except (TypeError, ValueError) as err:
+            raise ValueError(f"KernelRegressor state_dict config is invalid: {err}") from None
+        batched, draws = state.get("batched"), state.get("loo_draws", 0)
+        if not isinstance(batched, bool) or not isinstance(draws, int) or draws < 0:
+            raise ValueError("KernelRegressor state_dict needs a bool 'batched' and an int 'loo_draws' >= 0")
+        tensors = None
+        names = ("log_s", "obs", "act", "lengths")
+        if any(k in state for k in names):
+            if not all(isinstance(state.get(k), torch.Tensor) for k in names):
+                raise ValueError(f"KernelRegressor state_dict needs tensors {names} together")
+            tensors = self._checked_tensors(*(state[k] for k in names), groups=2 if cfg["per_output"] else 1,
+                                            batched=batched)
+        self._configure(**cfg)
+        self._batched, self._loo_draws = batched, draws
+        self.log_inv_bandwidth = None
+        self._x = self._y = self._len = None
+        self._centres = None
+        if tensors is not None:
+            log_s, self._x, self._y, self._len = tensors
+            self._set_log_s(log_s)
+
+    @staticmethod
+    def _checked_tensors(
+        log_s: torch.Tensor, x: torch.Tensor, y: torch.Tensor, n: torch.Tensor, *, groups: int, batched: bool
+    ) -> tuple[torch.Tensor, ...]:
+        """Copies of a state's tensors after checking them against each other (one-line ``ValueError``)."""
+        if x.dim() != 3 or x.shape[-1] != 3 or x.dtype not in (torch.float32, torch.float64):
+            raise ValueError(f"KernelRegressor state_dict obs must be float32/64 [E, N, 3], got {x.dtype} {tuple(x.shape)}")
+        e, nmax, _ = x.shape
+        if y.dtype != x.dtype or tuple(y.shape) != (e, nmax, 2):
+            raise ValueError(f"KernelRegressor state_dict act must be {x.dtype} [{e}, {nmax}, 2], got {y.dtype} {tuple(y.shape)}")
+        if not log_s.is_floating_point() or tuple(log_s.shape) != (e, groups, 3):
+            raise ValueError(f"KernelRegressor state_dict log_s must be float [{e}, {groups}, 3], got {tuple(log_s.shape)}")
+        if n.is_floating_point() or n.dtype == torch.bool or tuple(n.shape) != (e,):
+            raise ValueError(f"KernelRegressor state_dict lengths must be integer [{e}], got {n.dtype} {tuple(n.shape)}")
+        if e < 1 or (not batched and e != 1):
+            raise ValueError(f"KernelRegressor state_dict holds {e} experiments (unbatched needs exactly 1)")
+        if bool(((n < 0) | (n > nmax)).any()):
+            raise ValueError(f"KernelRegressor state_dict lengths must lie in [0, {nmax}], got {n.tolist()}")
+        valid = (torch.arange(nmax)[None, :] < n[:, None])[..., None]
+        for name, t in (("obs", x), ("act", y)):
+            inside = torch.where(valid, t, torch.zeros((), dtype=t.dtype))
+            if not bool(torch.isfinite(inside).all()) or bool((inside.abs() > MAX_ABS_INPUT).any()):
+                raise ValueError(f"KernelRegressor state_dict {name} has non-finite or out-of-range (> {MAX_ABS_INPUT:g}) values")
+        if not bool(torch.isfinite(log_s).all()):
+            raise ValueError("KernelRegressor state_dict log_s is not finite")
+        clean_x = torch.where(valid, x, torch.zeros((), dtype=x.dtype)).contiguous()
+        clean_y = torch.where(valid, y, torch.zeros((), dtype=y.dtype)).contiguous()
+        return log_s.detach().to(x.dtype).clone(), clean_x, clean_y, n.to(torch.int64).clone()
