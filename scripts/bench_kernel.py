@@ -1,18 +1,26 @@
-"""Benchmark KernelRegressor against statsmodels KernelReg(reg_type='lc', bw='cv_ls') (issue 2).
+"""Benchmark KernelRegressor against statsmodels KernelReg(reg_type='lc', bw='cv_ls') (issue 2), and its
+three backends against each other (issue 10).
 
 On generated positioning-like data (``aopi_torch.regressors.synthetic.positioning_like_data``):
 
 1. fit time at N=300 and N=900, per-output mode, against statsmodels cv_ls (one output at a time, as
    it works), and the LOO-MSE of both bandwidth choices computed by ONE function (exact float64
    leave-one-out; statsmodels' Gaussian kernel exp(-Δ²/(2h²)) means Σ⁻¹ = 1/(2h²));
-2. the shared-mode fit at N=10⁵ (sampled-query LOOCV) in a child process: wall time and peak RSS;
-3. prediction of 4096 queries against 10⁴ and 10⁵ points: kernel pairs / s of the fused kernel, the
-   pure-torch fallback and a plain matmul-expansion baseline, all measured in this run.
+2. the backends side by side: the g++ kernel (``native``), the numba kernel (no system compiler), the
+   dense torch path: warm fit at N=900 / 10⁴ and prediction of 4096 x 10⁵, as ratios to native; the cold
+   first-use cost (g++ build, numba JIT, numba's on-disk cache) in fresh child processes, apart from the
+   warm fit;
+3. the shared-mode fit at N=10⁵ (sampled-query LOOCV) in a child process: wall time and peak RSS;
+4. prediction of 4096 queries against 10⁴ and 10⁵ points: kernel pairs / s of the fused kernel, the
+   pure-torch fallback and a plain matmul-expansion baseline, all measured in this run;
+5. ``aopi reproduce --seeds 2`` with the native kernel, then with no C++ compiler on PATH and empty
+   caches (so numba compiles from scratch), one after the other in this run.
 
 Timings are noisy on a shared machine; every speed is also printed as a ratio against a baseline
-measured in the same run. ``--skip-slow`` skips statsmodels at N=900 (about 4 minutes).
+measured in the same run. ``--skip-slow`` skips statsmodels at N=900 (about 4 minutes) and the
+reproduction runs (about 4 minutes).
 
-    python scripts/bench_kernel.py            # the issue's full measurement
+    python scripts/bench_kernel.py            # the issues' full measurement
     python scripts/bench_kernel.py --skip-slow
 """
 
@@ -25,9 +33,11 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # numpy/scipy BLAS threads f
 import argparse
 import json
 import resource
+import shutil
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 import warnings
 from collections.abc import Callable
@@ -54,7 +64,7 @@ def loo_mse(obs: torch.Tensor, act: torch.Tensor, inv_bandwidth: torch.Tensor) -
     y = y - y.mean(1, keepdim=True)
     n = x.shape[1]
     log_s = inv_bandwidth.double().log().view(1, 2, 3)
-    yhat, _ = loo_terms(x, y, torch.tensor([n]), log_s, torch.arange(n)[None], native=False)
+    yhat, _ = loo_terms(x, y, torch.tensor([n]), log_s, torch.arange(n)[None], backend="torch")
     return ((yhat - y) ** 2).mean(1)[0]
 
 
@@ -250,15 +260,141 @@ def _exact_predict(q: torch.Tensor, x: torch.Tensor, y: torch.Tensor, s: torch.T
     return torch.cat(out)
 
 
+BACKENDS = ("native", "numba", "torch")
+
+
+def bench_backends(fit_ns: list[int], n_pred: int, b: int) -> dict[str, bool]:
+    """Warm fit and predict of every backend, as ratios to native; the fitted Σ⁻¹ must agree."""
+    ok: dict[str, bool] = {}
+    for n in fit_ns:
+        obs, act = data(n)
+        res = {}
+        for be in BACKENDS:
+            if be == "torch" and n > 1000:
+                continue  # dense Newton at N = 10⁴: minutes
+            reps = 5 if be != "torch" else 1
+            fit = partial(_fit_backend, obs, act, be)
+            fit()  # compile / warm caches
+            t, best, (reg, rep) = time_it(fit, reps)
+            res[be] = (t, reg.inv_bandwidth, rep.loocv_mse)
+        t0 = res["native"][0]
+        print(f"fit N={n} per-output, warm (median): " + ", ".join(
+            f"{be} {t * 1e3:.1f} ms ({t / t0:.2f}x native)" for be, (t, _, _) in res.items()))
+        s0, m0 = res["native"][1], res["native"][2]
+        for be, (_, s, m) in res.items():
+            rel = float(((s - s0).abs() / s0).max())
+            print(f"  {be:<6} Σ⁻¹ = {fmt(s)}  LOO-MSE {m:.9f}  (max |Δs|/s vs native {rel:.1e})")
+            if be != "native":
+                ok[f"fit N={n}: {be} Σ⁻¹ within 1 % and LOO-MSE within 0.1 % of native"] = (
+                    rel <= 0.01 and abs(m - m0) <= 1e-3 * m0)
+    obs, act = data(n_pred, seed=2)
+    q = data(b, seed=3)[0]
+    reg = KernelRegressor(max_loo_queries=2048)
+    reg.fit(obs, act)
+    times = {}
+    for be in BACKENDS:
+        reg.backend = be  # type: ignore[assignment]
+        qs = q if be != "torch" else q[:256]
+        with torch.no_grad():
+            reg.predict(qs)
+            t, _, _ = time_it(partial(reg.predict, qs), 3 if be != "torch" else 1)
+        times[be] = t * q.shape[0] / qs.shape[0]
+    reg.backend = "auto"
+    print(f"predict {b} x {n_pred} (Σ⁻¹ = {fmt(reg.inv_bandwidth)}, pruned): " + ", ".join(
+        f"{be} {t * 1e3:.1f} ms ({b * n_pred / t / 1e9:.2f} G pairs/s, {t / times['native']:.2f}x native)"
+        + (" [timed on 256 queries]" if be == "torch" else "") for be, t in times.items()))
+    return ok
+
+
+def _fit_backend(obs: torch.Tensor, act: torch.Tensor, backend: str) -> tuple[KernelRegressor, Any]:
+    reg = KernelRegressor(per_output=True, backend=backend)  # type: ignore[arg-type]
+    return reg, reg.fit(obs, act)
+
+
+def cold_child() -> None:
+    """Runs in a subprocess with fresh caches: the first-use cost of each compiled backend, then warm fits."""
+    torch.set_num_threads(THREADS)
+    obs, act = data(900)
+    out: dict[str, float] = {}
+    t = time.perf_counter()
+    lib = native.library()
+    out["native_build_s"] = time.perf_counter() - t if lib is not None else float("nan")
+    for be in ("native", "numba"):
+        if be == "native" and lib is None:
+            continue
+        t = time.perf_counter()
+        _fit_backend(obs, act, be)
+        out[f"{be}_first_fit_s"] = time.perf_counter() - t
+        out[f"{be}_warm_fit_s"] = time_it(partial(_fit_backend, obs, act, be), 5)[0]
+        t = time.perf_counter()
+        reg = _fit_backend(obs, act, be)[0]
+        reg.predict(obs[:10]).sum().backward()  # the autograd kernels too
+        out[f"{be}_first_grad_s"] = time.perf_counter() - t
+    print(json.dumps(out))
+
+
+def bench_cold() -> None:
+    with tempfile.TemporaryDirectory() as tmp:
+        env = {**os.environ, "AOPI_TORCH_CACHE": f"{tmp}/native", "NUMBA_CACHE_DIR": f"{tmp}/numba"}
+        runs = []
+        for _ in range(2):  # empty caches, then the caches the first run left
+            res = subprocess.run([sys.executable, __file__, "--child-cold"], capture_output=True, text=True, check=True,
+                                 env=env)
+            runs.append(json.loads(res.stdout.strip().splitlines()[-1]))
+    cold, warm = runs
+    print("cold first use (fresh process, empty caches), N=900 per-output fit:")
+    print(f"  native: g++ build {cold['native_build_s']:.2f} s; first fit {cold['native_first_fit_s']:.2f} s, "
+          f"warm fit {cold['native_warm_fit_s'] * 1e3:.1f} ms; first predict+backward {cold['native_first_grad_s']:.2f} s")
+    print(f"  numba:  first fit (JIT) {cold['numba_first_fit_s']:.2f} s, warm fit {cold['numba_warm_fit_s'] * 1e3:.1f} ms; "
+          f"first predict+backward (JIT) {cold['numba_first_grad_s']:.2f} s")
+    print(f"  next process, caches filled: native load+first fit {warm['native_build_s'] + warm['native_first_fit_s']:.2f} s; "
+          f"numba first fit {warm['numba_first_fit_s']:.2f} s, first predict+backward {warm['numba_first_grad_s']:.2f} s")
+
+
+def bench_reproduce(seeds: int) -> dict[str, bool]:
+    """``aopi reproduce --seeds N`` with the native kernel, then without a C++ compiler and with empty caches."""
+    aopi = shutil.which("aopi", path=os.path.dirname(sys.executable)) or shutil.which("aopi")
+    if aopi is None:
+        print("reproduce: the aopi command is not installed; skipped")
+        return {}
+    walls, summaries = {}, {}
+    with tempfile.TemporaryDirectory() as tmp:
+        # PATH holds only the interpreter's own directory: no g++ / c++ to find
+        bare = {k: v for k, v in os.environ.items() if k != "CXX"}
+        envs = {
+            "native": os.environ.copy(),
+            "no compiler": {**bare, "PATH": os.path.dirname(sys.executable), "AOPI_TORCH_CACHE": f"{tmp}/native",
+                            "NUMBA_CACHE_DIR": f"{tmp}/numba"},
+        }
+        for name, env in envs.items():
+            out = f"{tmp}/{name.replace(' ', '_')}"
+            cmd = [aopi, "reproduce", "--seeds", str(seeds), "--no-tensorboard", "--no-path-figures", "--quiet",
+                   "--out", out]
+            t = time.perf_counter()
+            subprocess.run(cmd, check=True, env=env, capture_output=True)
+            walls[name] = time.perf_counter() - t
+            summaries[name] = open(f"{out}/summary.json").read()
+    ratio = walls["no compiler"] / walls["native"]
+    same = summaries["native"] == summaries["no compiler"]
+    print(f"aopi reproduce --seeds {seeds}: native {walls['native']:.1f} s; no C++ compiler, empty caches (numba) "
+          f"{walls['no compiler']:.1f} s = {ratio:.2f}x native; summary.json identical: {same}")
+    return {f"reproduce --seeds {seeds} without a compiler <= 2x native": ratio <= 2.0}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--skip-slow", action="store_true", help="skip statsmodels cv_ls at N=900 (~4 min)")
+    ap.add_argument("--skip-slow", action="store_true",
+                    help="skip statsmodels cv_ls at N=900 (~4 min) and the two reproduce runs (~4 min)")
     ap.add_argument("--large-n", type=int, default=100_000, help="rows of the sampled shared-mode fit")
     ap.add_argument("--queries", type=int, default=4096, help="prediction queries")
     ap.add_argument("--child-large", type=int, default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--child-cold", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child_large is not None:
         large_child(args.child_large)
+        return
+    if args.child_cold:
+        cold_child()
         return
     torch.set_num_threads(THREADS)
     t = time.perf_counter()
@@ -276,8 +412,12 @@ def main() -> None:
             print(f"fit N={n} {'per-output' if po else 'shared'}: {t_fit:.3f} s (median of 3"
                   f"{', sampled LOOCV 4096 rows' if sampled else ''}); LOO-MSE "
                   f"{reg.loocv_mse(obs, act, max_queries=4096 if sampled else None):.6f}")
+    ok |= bench_backends([900, 10_000], 100_000, args.queries)
+    bench_cold()
     ok |= bench_large(args.large_n)
     ok |= bench_predict([10_000, 100_000], args.queries)
+    if not args.skip_slow:
+        ok |= bench_reproduce(2)
     print("targets:")
     for name, passed in ok.items():
         print(f"  {'PASS' if passed else 'MISS'}  {name}")

@@ -108,18 +108,24 @@ def _torch() -> Backend:
     return Backend("torch", dense.predict, dense.loo, _sums_via_loo(dense.loo))
 
 
-@functools.lru_cache(maxsize=None)
+_AVAILABLE: dict[str, bool] = {}
+
+
 def available(name: str) -> bool:
     """Whether backend ``name`` can run here (``native``: the C++ library builds; ``numba``: it imports)."""
-    if name == "native":
-        return native.library() is not None
-    if name == "numba":
-        try:
-            import numba  # noqa: F401
-        except ImportError:
-            return False
-        return True
-    return name == "torch"
+    if name not in _AVAILABLE:
+        if name == "native":
+            _AVAILABLE[name] = native.library() is not None
+        elif name == "numba":
+            try:
+                import numba  # noqa: F401
+            except ImportError:
+                _AVAILABLE[name] = False
+            else:
+                _AVAILABLE[name] = True
+        else:
+            _AVAILABLE[name] = name == "torch"
+    return _AVAILABLE[name]
 
 
 def resolve(name: BackendName) -> str:
@@ -135,6 +141,10 @@ def resolve(name: BackendName) -> str:
 
 
 @functools.lru_cache(maxsize=None)
-def get(name: str) -> Backend:
+def _build(name: str) -> Backend:
+    return _BUILDERS[name]()
+
+
+def get(name: BackendName) -> Backend:
     """The backend called ``name`` (``auto`` resolved first)."""
-    return _BUILDERS[resolve(name)]()  # type: ignore[arg-type]
+    return _build(resolve(name))

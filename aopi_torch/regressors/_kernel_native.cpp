@@ -1,7 +1,10 @@
-// Fused, blocked, online-softmax Nadaraya-Watson kernels for KernelRegressor (float32, CPU).
+// Fused, blocked, online-softmax Nadaraya-Watson kernels for KernelRegressor (CPU): prediction
+// (float32; with its derivatives in q and log s, float32 / float64) and the leave-one-out terms
+// (float32; with the Hessian in log s and the loss sums, float32 / float64).
 //
 // Built on first use by _kernel_native.py (g++ -O3 -march=native, plain C ABI, called through
-// ctypes); when it cannot be built the pure-torch path in kernel.py gives the same numbers.
+// ctypes); without a compiler _kernel_numba.py compiles the same algorithm with numba, and
+// _kernel_torch.py is the dense reference both are tested against.
 //
 // Layout: centres are structure-of-arrays, xt [E, 3, N] and yt [E, 2, N]; rows >= len[e] of
 // experiment e are padding and never read. s [E, P, 3] is diag(Σ⁻¹); P = 1 (one Σ⁻¹ for both

@@ -1,19 +1,22 @@
 """Build-on-first-use native (C++) kernels for :class:`~aopi_torch.regressors.kernel.KernelRegressor`.
 
-The C++ source (``_kernel_native.cpp`` beside this module) is compiled once per machine with ``g++ -O3 -march=native`` into a small shared
-library (no torch headers, so it builds in about a second) cached under ``$AOPI_TORCH_CACHE`` (default
-``~/.cache/aopi_torch``), and called through :mod:`ctypes` on contiguous float32 tensors. If no compiler
-is found or the build fails, :func:`library` returns ``None`` and the regressor uses its pure-torch path,
-which computes the same quantities. ``AOPI_TORCH_NATIVE=0`` disables the native path.
+The C++ source (``_kernel_native.cpp`` beside this module) is compiled once per machine with
+``g++ -O3 -march=native`` into a small shared library (no torch headers, so it builds in a few seconds)
+cached under ``$AOPI_TORCH_CACHE`` (default ``~/.cache/aopi_torch``), and called through :mod:`ctypes` on
+contiguous tensors, after :func:`check_layout` has checked every shape, length and index the kernels use.
+If no compiler is found or the build fails, :func:`library` returns ``None`` and the regressor uses the
+numba kernels (``_kernel_numba``), which compute the same quantities. ``AOPI_TORCH_NATIVE=0`` disables
+the native path.
 
-Both kernels are fused, blocked, online-softmax passes over the centres: logits with exact differences
+The kernels are fused, blocked, online-softmax passes over the centres: logits with exact differences
 (never the ``|q|^2 + |x|^2 - 2 q.x`` expansion, which loses the logits that matter once Σ⁻¹ is large in
 float32), weights below ``exp(-80)`` relative to the running maximum flushed to zero (so subnormals never
 slow the arithmetic and no global floating-point state is touched), threads over (experiment, query block).
 Blocks of centres whose bounding box cannot reach that threshold are skipped; callers sort the centres
 along the input whose kernel is narrowest (:func:`sorted_layout`) so that most blocks are skipped once Σ⁻¹
 is large. :func:`nw_loo_hess` (float32 or float64) also returns the second derivatives of the
-leave-one-out prediction in ``log s``, for the fit's Newton steps.
+leave-one-out prediction in ``log s``, for the fit's Newton steps; :func:`nw_predict_jac` the prediction's
+derivatives in the queries and ``log s``, for autograd.
 """
 
 from __future__ import annotations

@@ -62,30 +62,148 @@ def _bound(box: np.ndarray, q0: float, q1: float, q2: float, s0: float, s1: floa
 
 
 @njit(inline="always", **_OPTS)
-def _block(x0, x1, x2, j0, nb, q0, q1, q2, s0, s1, s2, self_j, buf):  # pragma: no cover - compiled
-    """Logits of one query against centres ``[j0, j0 + nb)`` into ``buf`` (``self_j`` masked); their max."""
-    bm = buf.dtype.type(NEG)
+def _block(x0, x1, x2, j0, nb, q0, q1, q2, s0, s1, s2, self_j, buf, ib):  # pragma: no cover - compiled
+    """Minus the logits (``Σ_d s_d (q_d - x_jd)² >= 0``) of one query against centres ``[j0, j0 + nb)`` into
+    ``buf`` (``self_j`` set to 1e30, so its weight is 0); returns the largest logit. The minimum is taken on
+    the integer view of the non-negative floats (same order), a reduction LLVM vectorises; a float max is not.
+    """
     for j in range(nb):
         d0 = q0 - x0[j0 + j]
         d1 = q1 - x1[j0 + j]
         d2 = q2 - x2[j0 + j]
-        v = -(s0 * d0 * d0 + s1 * d1 * d1 + s2 * d2 * d2)
-        buf[j] = v
-        bm = max(bm, v)
+        buf[j] = s0 * d0 * d0 + s1 * d1 * d1 + s2 * d2 * d2
     if 0 <= self_j - j0 < nb:
-        buf[self_j - j0] = NEG
-        bm = buf.dtype.type(NEG)
+        buf[self_j - j0] = -NEG
+    iv = buf.view(ib.dtype)
+    lo = iv[0]
+    for j in range(nb):
+        lo = min(lo, iv[j])
+    return -iv[:1].view(buf.dtype)[0] if lo == iv[0] else -_as_float(buf, iv, nb, lo)
+
+
+@njit(inline="always", **_OPTS)
+def _as_float(buf, iv, nb, lo):  # pragma: no cover - compiled
+    for j in range(nb):
+        if iv[j] == lo:
+            return buf[j]
+    return buf[0]
+
+
+@njit(inline="always", **_OPTS)
+def _weights(buf, nb, mm, cut, fast, ib):  # pragma: no cover - compiled
+    """``buf[j] <- exp(-buf[j] - mm)``, 0 below ``cut``; returns their sum. A polynomial with the exponent
+    set through an integer view (branch-free, so the loop vectorises): ``fast`` (float32) the Cephes expf
+    one (~1 ulp), else (float64) a degree-12 Taylor polynomial."""
+    T = buf.dtype.type
+    z = T(0.0)
+    if fast:
+        fb = ib.view(buf.dtype)
         for j in range(nb):
-            bm = max(bm, buf[j])
-    return bm
+            u0 = -buf[j] - mm
+            u = max(u0, cut)
+            n = np.floor(u * T(1.44269504088896341) + T(0.5))
+            r = u - n * T(0.693359375) + n * T(2.12194440e-4)
+            p = T(1.9875691500e-4)
+            p = p * r + T(1.3981999507e-3)
+            p = p * r + T(8.3334519073e-3)
+            p = p * r + T(4.1665795894e-2)
+            p = p * r + T(1.6666665459e-1)
+            p = p * r + T(5.0000001201e-1)
+            p = p * r * r + r + T(1.0)
+            ib[j] = (ib.dtype.type(n) + 127) << 23
+            buf[j] = p if u0 >= cut else T(0.0)
+        for j in range(nb):
+            w = buf[j] * fb[j]
+            buf[j] = w
+            z += w
+    else:  # float64: a degree-12 Taylor polynomial on |r| <= ln2/2 (~1e-15 relative), as in the C++ kernel
+        fb = ib.view(buf.dtype)
+        for j in range(nb):
+            u0 = -buf[j] - mm
+            u = max(u0, cut)
+            n = np.floor(u * T(1.4426950408889634) + T(0.5))
+            r = u - n * T(0.6931471803691238) - n * T(1.9082149292705877e-10)
+            p = T(2.08767569878681e-09)
+            p = p * r + T(2.505210838544172e-08)
+            p = p * r + T(2.755731922398589e-07)
+            p = p * r + T(2.755731922398589e-06)
+            p = p * r + T(2.48015873015873e-05)
+            p = p * r + T(1.984126984126984e-04)
+            p = p * r + T(1.388888888888889e-03)
+            p = p * r + T(8.333333333333333e-03)
+            p = p * r + T(4.166666666666666e-02)
+            p = p * r + T(1.666666666666667e-01)
+            p = p * r + T(0.5)
+            p = p * r + T(1.0)
+            p = p * r + T(1.0)
+            ib[j] = (ib.dtype.type(n) + 1023) << 52
+            buf[j] = p if u0 >= cut else T(0.0)
+        for j in range(nb):
+            w = buf[j] * fb[j]
+            buf[j] = w
+            z += w
+    return z
+
+
+@njit(inline="always", **_OPTS)
+def _rescale(a, m_old, bm, cut):  # pragma: no cover - compiled
+    """A new running maximum ``bm``: scale the accumulators ``a`` by exp(m_old - bm) (0 below the cut)."""
+    f = math.exp(max(m_old - bm, 2.5 * cut)) if m_old - bm >= cut else 0.0
+    for t in range(a.shape[0]):
+        a[t] *= f
+
+
+@njit(inline="always", **_OPTS)
+def _moments(v, d0, d1, d2, nb, want_h, a, base):  # pragma: no cover - compiled
+    """``a[base + 1 + d] += Σ v D_d`` and, with ``want_h``, ``a[base + 4 + k] += Σ v D_a D_b`` (pairs k)."""
+    T = v.dtype.type
+    m0 = T(0.0)
+    m1 = T(0.0)
+    m2 = T(0.0)
+    if not want_h:
+        for j in range(nb):
+            m0 += v[j] * d0[j]
+            m1 += v[j] * d1[j]
+            m2 += v[j] * d2[j]
+    else:
+        h0 = T(0.0)
+        h1 = T(0.0)
+        h2 = T(0.0)
+        h3 = T(0.0)
+        h4 = T(0.0)
+        h5 = T(0.0)
+        for j in range(nb):
+            va = v[j] * d0[j]
+            vb = v[j] * d1[j]
+            vc = v[j] * d2[j]
+            m0 += va
+            m1 += vb
+            m2 += vc
+            h0 += va * d0[j]
+            h1 += va * d1[j]
+            h2 += va * d2[j]
+            h3 += vb * d1[j]
+            h4 += vb * d2[j]
+            h5 += vc * d2[j]
+        a[base + 4] += h0
+        a[base + 5] += h1
+        a[base + 6] += h2
+        a[base + 7] += h3
+        a[base + 8] += h4
+        a[base + 9] += h5
+    a[base + 1] += m0
+    a[base + 2] += m1
+    a[base + 3] += m2
 
 
 @njit(parallel=True, **_OPTS)
-def _predict_kernel(q, xt, yt, lens, s, boxes, want_jac, out, dq, dls):  # pragma: no cover - compiled
+def _predict_kernel(q, xt, yt, lens, s, boxes, want_jac, fast, itype, out, dq, dls):  # pragma: no cover
     e_, b_, _ = q.shape
     p_ = s.shape[1]
     qblocks = (b_ + QB - 1) // QB
     nout = 2 if p_ == 1 else 1
+    T = xt.dtype.type
+    cut, neg = T(CUT), T(NEG)
     for task in prange(e_ * qblocks):
         e = task // qblocks
         b0 = (task % qblocks) * QB
@@ -94,8 +212,11 @@ def _predict_kernel(q, xt, yt, lens, s, boxes, want_jac, out, dq, dls):  # pragm
         nblk = (n + NB - 1) // NB
         x0, x1, x2 = xt[e, 0], xt[e, 1], xt[e, 2]
         buf = np.empty(NB, dtype=xt.dtype)
-        m = np.full((nq, p_), NEG, dtype=xt.dtype)
-        acc = np.zeros((nq, p_, 21), dtype=xt.dtype)  # Σw, ΣwΔ(3), ΣwD(3); per output: Σwy, ΣwyΔ, ΣwyD
+        ib = np.empty(NB, dtype=itype.dtype)
+        wy = np.empty(NB, dtype=xt.dtype)
+        dd = np.empty((6, NB), dtype=xt.dtype)  # Δ_d, then D_d = Δ_d²
+        m = np.full((nq, p_), neg, dtype=xt.dtype)
+        acc = np.zeros((nq, p_, 30), dtype=xt.dtype)  # Σw, ΣwΔ(3), ΣwD(3) | per output (10 + 10 o): Σwy, ΣwyΔ, ΣwyD
         first = np.zeros((nq, p_), dtype=np.int64)
         for i in range(nq):
             for p in range(p_):
@@ -121,62 +242,47 @@ def _predict_kernel(q, xt, yt, lens, s, boxes, want_jac, out, dq, dls):  # pragm
                             continue
                     j0 = k * NB
                     nb = min(NB, n - j0)
-                    bm = _block(x0, x1, x2, j0, nb, q0, q1, q2, s0, s1, s2, -1, buf)
+                    bm = _block(x0, x1, x2, j0, nb, q0, q1, q2, s0, s1, s2, -1, buf, ib)
                     a = acc[i, p]
                     if bm > m[i, p]:
-                        f = math.exp(max(m[i, p] - bm, -200.0)) if m[i, p] - bm >= CUT else 0.0
-                        for t in range(21):
-                            a[t] *= f
+                        _rescale(a, m[i, p], bm, cut)
                         m[i, p] = bm
-                    mm = m[i, p]
-                    for j in range(nb):
-                        u = buf[j] - mm
-                        buf[j] = math.exp(max(u, CUT)) if u >= CUT else 0.0
-                    z = buf.dtype.type(0.0)
-                    for j in range(nb):
-                        z += buf[j]
-                    a[0] += z
-                    for o in range(nout):
-                        yo = yt[e, o if p_ == 1 else p]
-                        c = 7 + 7 * o
-                        sy = buf.dtype.type(0.0)
-                        for j in range(nb):
-                            sy += buf[j] * yo[j0 + j]
-                        a[c] += sy
+                    a[0] += _weights(buf, nb, m[i, p], cut, fast, ib)
                     if want_jac:
                         for j in range(nb):
-                            w = buf[j]
-                            d0 = q0 - x0[j0 + j]
-                            d1 = q1 - x1[j0 + j]
-                            d2 = q2 - x2[j0 + j]
-                            a[1] += w * d0
-                            a[2] += w * d1
-                            a[3] += w * d2
-                            a[4] += w * d0 * d0
-                            a[5] += w * d1 * d1
-                            a[6] += w * d2 * d2
-                            for o in range(nout):
-                                wy = w * yt[e, o if p_ == 1 else p, j0 + j]
-                                c = 7 + 7 * o
-                                a[c + 1] += wy * d0
-                                a[c + 2] += wy * d1
-                                a[c + 3] += wy * d2
-                                a[c + 4] += wy * d0 * d0
-                                a[c + 5] += wy * d1 * d1
-                                a[c + 6] += wy * d2 * d2
+                            dd[0, j] = q0 - x0[j0 + j]
+                            dd[1, j] = q1 - x1[j0 + j]
+                            dd[2, j] = q2 - x2[j0 + j]
+                            dd[3, j] = dd[0, j] * dd[0, j]
+                            dd[4, j] = dd[1, j] * dd[1, j]
+                            dd[5, j] = dd[2, j] * dd[2, j]
+                        _moments(buf, dd[0], dd[1], dd[2], nb, False, a, 0)
+                        _moments(buf, dd[3], dd[4], dd[5], nb, False, a, 3)
+                    for o in range(nout):
+                        yo = yt[e, o if p_ == 1 else p]
+                        c = 10 + 10 * o
+                        sy = T(0.0)
+                        for j in range(nb):
+                            v = buf[j] * yo[j0 + j]
+                            wy[j] = v
+                            sy += v
+                        a[c] += sy
+                        if want_jac:
+                            _moments(wy, dd[0], dd[1], dd[2], nb, False, a, c)
+                            _moments(wy, dd[3], dd[4], dd[5], nb, False, a, c + 3)
         for i in range(nq):
             row = b0 + i
             for o in range(2):
                 p = o if p_ == 2 else 0
                 a = acc[i, p]
-                c = 7 + 7 * (0 if p_ == 2 else o)
+                c = 10 + 10 * (0 if p_ == 2 else o)
                 out[e, row, o] = 0.0
                 for d in range(3):
                     dq[e, row, o, d] = 0.0
                     dls[e, row, o, d] = 0.0
                 if not a[0] > 0:
                     continue
-                inv = 1.0 / a[0]
+                inv = T(1.0) / a[0]
                 ey = a[c] * inv
                 out[e, row, o] = ey
                 if want_jac:
@@ -186,11 +292,13 @@ def _predict_kernel(q, xt, yt, lens, s, boxes, want_jac, out, dq, dls):  # pragm
 
 
 @njit(parallel=True, **_OPTS)
-def _loo_kernel(qidx, xt, yt, lens, s, boxes, active, want_h, pa, pb, yhat, jac, hess):  # pragma: no cover
+def _loo_kernel(qidx, xt, yt, lens, s, boxes, active, want_h, fast, itype, pa, pb, yhat, jac, hess):  # pragma: no cover
     e_, m_ = qidx.shape
     p_ = s.shape[1]
     qblocks = (m_ + QB - 1) // QB
     nout = 2 if p_ == 1 else 1
+    T = xt.dtype.type
+    cut, neg = T(CUT), T(NEG)
     for task in prange(e_ * qblocks):
         e = task // qblocks
         r0 = (task % qblocks) * QB
@@ -199,8 +307,10 @@ def _loo_kernel(qidx, xt, yt, lens, s, boxes, active, want_h, pa, pb, yhat, jac,
         nblk = (n + NB - 1) // NB
         x0, x1, x2 = xt[e, 0], xt[e, 1], xt[e, 2]
         buf = np.empty(NB, dtype=xt.dtype)
+        ib = np.empty(NB, dtype=itype.dtype)
+        wy = np.empty(NB, dtype=xt.dtype)
         dd = np.empty((3, NB), dtype=xt.dtype)
-        m = np.full((nq, p_), NEG, dtype=xt.dtype)
+        m = np.full((nq, p_), neg, dtype=xt.dtype)
         # Σw, ΣwD(3), ΣwDaDb(6); per output (10 + 10 o): Σw(y - y_q), Σw(y - y_q)D(3), Σw(y - y_q)DaDb(6)
         acc = np.zeros((nq, p_, 30), dtype=xt.dtype)
         for kk in range(-1, nblk):
@@ -222,63 +332,34 @@ def _loo_kernel(qidx, xt, yt, lens, s, boxes, active, want_h, pa, pb, yhat, jac,
                             continue
                     j0 = k * NB
                     nb = min(NB, n - j0)
-                    bm = _block(x0, x1, x2, j0, nb, q0, q1, q2, s0, s1, s2, me, buf)
+                    bm = _block(x0, x1, x2, j0, nb, q0, q1, q2, s0, s1, s2, me, buf, ib)
                     if bm <= 0.5 * NEG:
                         continue
                     a = acc[i, p]
                     if bm > m[i, p]:
-                        f = math.exp(max(m[i, p] - bm, -200.0)) if m[i, p] - bm >= CUT else 0.0
-                        for t in range(30):
-                            a[t] *= f
+                        _rescale(a, m[i, p], bm, cut)
                         m[i, p] = bm
-                    mm = m[i, p]
+                    a[0] += _weights(buf, nb, m[i, p], cut, fast, ib)
                     for j in range(nb):
-                        u = buf[j] - mm
-                        buf[j] = math.exp(max(u, CUT)) if u >= CUT else 0.0
                         d0 = q0 - x0[j0 + j]
                         d1 = q1 - x1[j0 + j]
                         d2 = q2 - x2[j0 + j]
                         dd[0, j] = d0 * d0
                         dd[1, j] = d1 * d1
                         dd[2, j] = d2 * d2
-                    for c in range(1 + nout):
-                        base = 0 if c == 0 else 10 + 10 * (c - 1)
-                        oc = (c - 1 if p_ == 1 else p) if c > 0 else 0
-                        yq = yt[e, oc, me]
-                        t0 = buf.dtype.type(0.0)
-                        t1 = buf.dtype.type(0.0)
-                        t2 = buf.dtype.type(0.0)
-                        t3 = buf.dtype.type(0.0)
-                        h0 = buf.dtype.type(0.0)
-                        h1 = buf.dtype.type(0.0)
-                        h2 = buf.dtype.type(0.0)
-                        h3 = buf.dtype.type(0.0)
-                        h4 = buf.dtype.type(0.0)
-                        h5 = buf.dtype.type(0.0)
+                    _moments(buf, dd[0], dd[1], dd[2], nb, want_h, a, 0)
+                    for o in range(nout):
+                        oc = o if p_ == 1 else p
+                        yo = yt[e, oc]
+                        yq = yo[me]
+                        sy = T(0.0)
                         for j in range(nb):
-                            v = buf[j] if c == 0 else buf[j] * (yt[e, oc, j0 + j] - yq)
-                            va, vb, vc = v * dd[0, j], v * dd[1, j], v * dd[2, j]
-                            t0 += v
-                            t1 += va
-                            t2 += vb
-                            t3 += vc
-                            if want_h:
-                                h0 += va * dd[0, j]
-                                h1 += va * dd[1, j]
-                                h2 += va * dd[2, j]
-                                h3 += vb * dd[1, j]
-                                h4 += vb * dd[2, j]
-                                h5 += vc * dd[2, j]
-                        a[base] += t0
-                        a[base + 1] += t1
-                        a[base + 2] += t2
-                        a[base + 3] += t3
-                        a[base + 4] += h0
-                        a[base + 5] += h1
-                        a[base + 6] += h2
-                        a[base + 7] += h3
-                        a[base + 8] += h4
-                        a[base + 9] += h5
+                            v = buf[j] * (yo[j0 + j] - yq)
+                            wy[j] = v
+                            sy += v
+                        base = 10 + 10 * o
+                        a[base] += sy
+                        _moments(wy, dd[0], dd[1], dd[2], nb, want_h, a, base)
         for i in range(nq):
             row = r0 + i
             me = qidx[e, row]
@@ -295,7 +376,7 @@ def _loo_kernel(qidx, xt, yt, lens, s, boxes, active, want_h, pa, pb, yhat, jac,
                 a = acc[i, p]
                 if not a[0] > 0:
                     continue
-                inv = 1.0 / a[0]
+                inv = T(1.0) / a[0]
                 base = 10 + 10 * (0 if p_ == 2 else o)
                 ey = a[base] * inv
                 yhat[e, row, o] = yt[e, o, me] + ey
@@ -307,14 +388,22 @@ def _loo_kernel(qidx, xt, yt, lens, s, boxes, active, want_h, pa, pb, yhat, jac,
                     jac[e, row, o, d] = -s[e, p, d] * (eyd[d] - ey * ed[d])
                 if want_h:
                     for t in range(6):
-                        ia, ib = pa[t], pb[t]
-                        c3 = (a[base + 4 + t] * inv - ed[ib] * eyd[ia] - ed[ia] * eyd[ib] - ey * a[4 + t] * inv
-                              + 2 * ey * ed[ia] * ed[ib])
-                        hess[e, row, o, t] = s[e, p, ia] * s[e, p, ib] * c3 + (jac[e, row, o, ia] if ia == ib else 0.0)
+                        ia, ib2 = pa[t], pb[t]
+                        c3 = (a[base + 4 + t] * inv - ed[ib2] * eyd[ia] - ed[ia] * eyd[ib2] - ey * a[4 + t] * inv
+                              + 2 * ey * ed[ia] * ed[ib2])
+                        hess[e, row, o, t] = s[e, p, ia] * s[e, p, ib2] * c3 + (jac[e, row, o, ia] if ia == ib2 else 0.0)
 
 
 def _np(t: torch.Tensor, dtype: torch.dtype) -> np.ndarray:
     return t.detach().to(dtype).contiguous().numpy()
+
+
+_ITYPE = {torch.float32: np.empty(0, np.int32), torch.float64: np.empty(0, np.int64)}
+
+
+def _exp_mode(dt: torch.dtype) -> tuple[bool, np.ndarray]:
+    """Which polynomial exp (float32 or float64) and the integer type of the same width, for the bit views."""
+    return dt == torch.float32, _ITYPE[dt]
 
 
 def _set_threads(threads: int) -> None:
@@ -335,8 +424,9 @@ def predict(
     dq = torch.empty(e, b, 2, 3, dtype=dt)
     dls = torch.empty(e, b, 2, 3, dtype=dt)
     _set_threads(threads)
-    _predict_kernel(_np(q, dt), xn, _np(yt, dt), lens, _np(s, dt), _boxes(xn, lens), jac, out.numpy(), dq.numpy(),
-                    dls.numpy())
+    fast, itype = _exp_mode(dt)
+    _predict_kernel(_np(q, dt), xn, _np(yt, dt), lens, _np(s, dt), _boxes(xn, lens), jac, fast, itype, out.numpy(),
+                    dq.numpy(), dls.numpy())
     return (out, dq, dls) if jac else (out, None, None)
 
 
@@ -356,6 +446,7 @@ def loo(
     jac = torch.empty(e, m, 2, 3, dtype=dt)
     hess = torch.empty(e, m, 2, 6, dtype=dt)
     _set_threads(threads)
-    _loo_kernel(_np(qidx, torch.int64), xn, _np(yt, dt), lens, _np(s, dt), _boxes(xn, lens), act, hessian, _PA, _PB,
-                yhat.numpy(), jac.numpy(), hess.numpy())
+    fast, itype = _exp_mode(dt)
+    _loo_kernel(_np(qidx, torch.int64), xn, _np(yt, dt), lens, _np(s, dt), _boxes(xn, lens), act, hessian, fast, itype,
+                _PA, _PB, yhat.numpy(), jac.numpy(), hess.numpy())
     return yhat, jac, (hess if hessian else None)
