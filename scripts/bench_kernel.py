@@ -211,7 +211,7 @@ def bench_predict(ns: list[int], b: int) -> dict[str, bool]:
         # the same fused kernel on unsorted centres: block boxes span everything, nothing is pruned
         xt, yt = obs.T[None].contiguous(), (act - act.mean(0)).T[None].contiguous()
         full = partial(native.nw_predict, q[None], xt, yt, torch.tensor([n]), s.view(1, 1, 3), threads=THREADS)
-        t_full, b_full, _ = time_it(full, reps)
+        t_full, b_full, p_full = time_it(full, reps)
         # torch ops with 2 intra-op threads can run several times slower than with 1 on a loaded
         # machine (descheduled OpenMP workers): give the torch baselines the better of 1 and 2 threads
         t_exp, b_exp, p_exp, th_exp = _best_threads(partial(expansion_predict, q, obs, act, s), reps)
@@ -236,10 +236,34 @@ def bench_predict(ns: list[int], b: int) -> dict[str, bool]:
               f"(timed on {sub} queries, {th_tor} torch thread(s))")
         print(f"  => vs matmul expansion: pruned {t_exp / t_nat:.0f}x, no pruning {t_exp / t_full:.1f}x; "
               f"pruned vs torch fallback {t_tor / t_nat:.0f}x")
+        ymean = act.mean(0)
+        print(f"  accuracy: pruned vs unpruned max|Δ| {(p_nat - (p_full[0] + ymean)).abs().max():.1e}; "
+              f"vs float64 pruned {(p_nat.double() - ref).abs().max():.1e}, unpruned "
+              f"{((p_full[0] + ymean).double() - ref).abs().max():.1e} (|a| up to {act.abs().max():.2f})")
+        if n == 10_000:
+            accuracy_at_large_inverse_bandwidth(obs, act, q[:512], s)
         if n == 100_000:
             ok[f"predict {b}x{n} >= 1 G pairs/s (pruned)"] = pairs / t_nat >= 1e9
             ok[f"predict {b}x{n} >= 1 G pairs/s (no pruning, every pair)"] = pairs / t_full >= 1e9
     return ok
+
+
+def accuracy_at_large_inverse_bandwidth(obs: torch.Tensor, act: torch.Tensor, q: torch.Tensor, s: torch.Tensor) -> None:
+    """float32 kernels against float64 where Σ⁻¹ is large: pruned and unpruned err alike (float32 arithmetic)."""
+    n = obs.shape[0]
+    lay_x, lay_y = obs.T[None].contiguous(), (act - act.mean(0)).T[None].contiguous()
+    for top in (1e5, 1e6, 1e7, 1e8):
+        sb = s * (top / s.max())
+        reg = KernelRegressor(max_iter=0)
+        reg.fit(obs, act)
+        with torch.no_grad():
+            reg.log_inv_bandwidth.copy_(sb.log().view(1, 1, 3))
+            pruned = reg.predict(q)
+        unpruned = native.nw_predict(q[None], lay_x, lay_y, torch.tensor([n]), sb.view(1, 1, 3), threads=THREADS)[0]
+        unpruned = unpruned + act.mean(0)
+        ref = _exact_predict(q, obs, act, sb)
+        print(f"  Σ⁻¹ max {top:.0e}: float32 vs float64 max|err| pruned {(pruned.double() - ref).abs().max():.1e}, "
+              f"unpruned {(unpruned.double() - ref).abs().max():.1e}; pruned vs unpruned {(pruned - unpruned).abs().max():.1e}")
 
 
 def _best_threads(fn: Callable[[], Any], repeats: int) -> tuple[float, float, Any, int]:
