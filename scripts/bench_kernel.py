@@ -299,7 +299,7 @@ def bench_backends(fit_ns: list[int], n_pred: int, b: int) -> dict[str, bool]:
             reps = 5 if be != "torch" else 1
             fit = partial(_fit_backend, obs, act, be)
             fit()  # compile / warm caches
-            t, best, (reg, rep) = time_it(fit, reps)
+            t, _, (reg, rep) = time_it(fit, reps)
             res[be] = (t, reg.inv_bandwidth, rep.loocv_mse)
         t0 = res["native"][0]
         print(f"fit N={n} per-output, warm (median): " + ", ".join(
@@ -397,7 +397,8 @@ def bench_reproduce(seeds: int) -> dict[str, bool]:
             t = time.perf_counter()
             subprocess.run(cmd, check=True, env=env, capture_output=True)
             walls[name] = time.perf_counter() - t
-            summaries[name] = open(f"{out}/summary.json").read()
+            with open(f"{out}/summary.json") as fh:
+                summaries[name] = fh.read()
     ratio = walls["no compiler"] / walls["native"]
     same = summaries["native"] == summaries["no compiler"]
     print(f"aopi reproduce --seeds {seeds}: native {walls['native']:.1f} s; no C++ compiler, empty caches (numba) "

@@ -8,9 +8,11 @@ import pytest
 import torch
 
 from aopi_torch.regressors import KernelRegressor
+from aopi_torch.regressors import _kernel_autograd as autograd
 from aopi_torch.regressors import _kernel_backends as backends
 from aopi_torch.regressors import _kernel_native as native_mod
 from aopi_torch.regressors import _kernel_numba as numba_mod
+from aopi_torch.regressors._kernel_native import sorted_layout
 from aopi_torch.regressors.synthetic import positioning_like_data
 
 COMPILED = ["native", "numba"]
@@ -51,31 +53,28 @@ def _fitted(per_output: bool, dtype: torch.dtype, backend: str = "auto", n: int 
 @pytest.mark.parametrize("per_output", [False, True])
 def test_gradcheck_predict_and_loo_mse_on_the_default_backend(per_output: bool) -> None:
     reg = _fitted(per_output, torch.float64)
-    assert reg._kernels().name == "native"
+    kern = reg._kernels()
+    assert kern.name == "native"
     obs, act = _data(40, seed=30)
     log_s = reg.log_inv_bandwidth.detach().clone().requires_grad_(True)
     q = _data(6, seed=31)[0].double().requires_grad_(True)
+    _, lay = reg._predict_centres()  # centred, sorted centres in float64
 
     def pred(q: torch.Tensor, log_s: torch.Tensor) -> torch.Tensor:
-        with torch.no_grad():
-            reg.log_inv_bandwidth.copy_(log_s)
-        ymean, lay = reg._predict_centres()
-        from aopi_torch.regressors import _kernel_autograd as ag
-
-        return ag.predict(q[None], log_s, lay.xt, lay.yt, reg._len, reg._kernels())
+        return autograd.predict(q[None], log_s, lay.xt, lay.yt, reg._len, kern)
 
     assert torch.autograd.gradcheck(pred, (q, log_s), eps=1e-6, atol=1e-6, rtol=1e-5)
+    x, y = obs.double()[None], act.double()[None]
+    loo_lay = sorted_layout(x, y - y.mean(1, keepdim=True), torch.tensor([40]), torch.tensor([0]), torch.float64)
 
     def loo(log_s: torch.Tensor) -> torch.Tensor:
-        x, y = obs.double()[None], act.double()[None]
-        from aopi_torch.regressors import _kernel_autograd as ag
-        from aopi_torch.regressors._kernel_native import sorted_layout
-
-        y = y - y.mean(1, keepdim=True)
-        lay = sorted_layout(x, y, torch.tensor([40]), torch.tensor([0]), torch.float64)
-        return ag.loo_mse(log_s, lay.rank, lay.xt, lay.yt, torch.tensor([40]), reg._kernels())
+        return autograd.loo_mse(log_s, loo_lay.rank, loo_lay.xt, loo_lay.yt, torch.tensor([40]), kern)
 
     assert torch.autograd.gradcheck(loo, (log_s,), eps=1e-6, atol=1e-7, rtol=1e-5)
+    # the module's own loo_mse is that function, on the same data
+    with torch.no_grad():
+        reg.log_inv_bandwidth.copy_(log_s)
+    torch.testing.assert_close(reg.loo_mse(obs.double(), act.double()), loo(log_s)[0].detach())
 
 
 @pytest.mark.parametrize("per_output", [False, True])

@@ -140,7 +140,7 @@ def resolve(name: BackendName) -> str:
     return name
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _build(name: str) -> Backend:
     return _BUILDERS[name]()
 

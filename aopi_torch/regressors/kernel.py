@@ -547,7 +547,7 @@ class KernelRegressor(nn.Module):
         if e != log_s.shape[0]:
             raise ValueError(f"loo_mse got {e} experiments, the fit has {log_s.shape[0]}")
         valid = torch.arange(x.shape[1])[None, :] < n[:, None]
-        ymean, std = masked_mean_std(y, valid)
+        ymean, _ = masked_mean_std(y, valid)
         yc = torch.where(valid[..., None], y - ymean, torch.zeros((), dtype=x.dtype))
         self._loo_draws += 1  # each call draws a new sample (fits use draw 0)
         qidx = self._query_rows(n, x.shape[1], max_queries, draw=self._loo_draws)
