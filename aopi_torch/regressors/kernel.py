@@ -19,8 +19,8 @@ a batched, box-bounded Newton method on ``log s`` with the analytic Hessian (the
 of a linear function of ``s``, so all derivatives are weighted moments of the pairwise squared
 differences, accumulated in the same fused pass). A cold fit of more than 512 rows starts from a fit on
 a 256-row subsample, the first phase (in the data's dtype) stops in the optimum's quadratic basin, and
-full-LOO fits of up to 2²¹ kernel pairs finish with a float64 Newton polish, so the result is the
-float64 optimum whichever backend computed it.
+full-LOO fits of up to 2²¹ kernel pairs finish with a float64 Newton polish, so their result is the
+float64 optimum whichever backend computed it (larger or sampled fits stop at ``tol`` in the data's dtype).
 """
 
 from __future__ import annotations
@@ -125,7 +125,8 @@ class KernelRegressor(nn.Module):
         inv_bandwidth_bounds: bounds on ``s_d · var(z_d)`` (so in units of the data's spread); keeps an
             irrelevant input's s from collapsing to 0 and a repeated point's from exploding.
         backend: ``"auto"`` (``native`` where the C++ kernel builds, else ``numba``, else ``torch``),
-            ``"native"``, ``"numba"`` or ``"torch"``; all give the same numbers to float rounding.
+            ``"native"``, ``"numba"`` or ``"torch"``. They run the same fit and reach the same optimum (Σ⁻¹
+            within ~1e-4 relative on demonstration data); kernel values agree to float32 rounding.
         num_threads: threads of the compiled kernels (default ``torch.get_num_threads()``).
         seed: keys the counter-based hash that samples the LOO query rows (with the experiment's row count).
 
