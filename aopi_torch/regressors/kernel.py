@@ -37,8 +37,8 @@ from . import _kernel_autograd as autograd
 from . import _kernel_backends as backends
 from ._inputs import fit_inputs, masked_mean_std, query_inputs
 from ._kernel_backends import BackendName
+from ._kernel_fit import FitSettings, minimise, query_rows
 from ._kernel_native import Layout, sort_dim, sorted_layout
-from ._kernel_optim import MinimizeResult, minimize_newton
 from ._kernel_torch import softmax_flushed
 from .base import FitReport, register
 
@@ -68,9 +68,6 @@ def kernel_weights(
     return softmax_flushed(logits)
 
 
-_POLISH_PAIRS = 1 << 21  # experiments whose full LOO has at most this many kernel pairs end with a float64 polish
-_MAX_STEP = 2.0  # the largest change of any log s in one Newton iteration
-_PREFIT_ROWS = 256  # polished cold fits of more than twice this many rows start from a subsample's fit
 MAX_ABS_INPUT = 1e6  # fit refuses |obs|, |act| beyond this; predict clamps query coordinates to ±10 x this
 
 
@@ -103,9 +100,6 @@ def loo_terms(
     yhat, jac, _ = backends.get(backend).loo(sq, layout.xt, layout.yt, lengths, log_s.exp().to(x.dtype),
                                              threads=threads)
     return yhat, jac
-
-
-_PAIR_INDEX = torch.tensor([[0, 1, 2], [1, 3, 4], [2, 4, 5]])
 
 
 @register("kernel")
@@ -240,147 +234,6 @@ class KernelRegressor(nn.Module):
             self.log_inv_bandwidth = nn.Parameter(log_s.detach().clone())
         self._centres = None
 
-    def _query_rows(self, n: torch.Tensor, max_rows: int, limit: int | None, draw: int = 0) -> torch.Tensor:
-        """``qidx [E, M]``: each experiment's valid rows in order, or — where it has more than ``limit`` — a
-        uniform sample of ``limit`` of them. The sample is a pure function of the regressor's seed, the
-        experiment's row count and ``draw`` (counter-based hashing, no shared generator): an experiment's
-        fit does not depend on the other experiments in the batch, and a re-fit on unchanged data sees
-        the same objective."""
-        idx = torch.arange(max_rows).expand(n.shape[0], max_rows)
-        if limit is None or max_rows <= limit:
-            return torch.where(idx < n[:, None], idx, -1)
-        from ..envs.noise import CounterNoise, mix_key
-
-        sampled = n > limit
-        streams = CounterNoise(torch.tensor([mix_key(self.seed, int(k), draw) for k in n.tolist()], dtype=torch.int64))
-        keys = torch.where(sampled[:, None], streams.uniform(0, (n.shape[0], max_rows))[..., 0],
-                           idx.to(torch.float64) / (max_rows + 1))  # unsampled: rows in order
-        keys = keys.masked_fill(idx >= n[:, None], 2.0)
-        order = torch.argsort(keys, dim=1, stable=True)[:, :limit]
-        return torch.where(keys.gather(1, order) < 2.0, order, -1)
-
-    def _minimise(
-        self,
-        x: torch.Tensor,
-        yc: torch.Tensor,
-        n: torch.Tensor,
-        var: torch.Tensor,
-        qidx: torch.Tensor,
-        theta0: torch.Tensor,
-        lo: torch.Tensor,
-        hi: torch.Tensor,
-        *,
-        kern: backends.Backend,
-        sampled: torch.Tensor,
-        prefit: bool = False,
-        y_exact: torch.Tensor | None = None,
-    ) -> tuple[MinimizeResult, MinimizeResult | None, int, torch.Tensor]:
-        """Minimise the LOO error over ``log s`` from ``theta0 [E, P, 3]`` within ``[lo, hi]``.
-
-        Newton with the exact Hessian on the data's dtype, then (full LOO with at most ``_POLISH_PAIRS``
-        kernel pairs) a float64 Newton polish to the float64 optimum; ``prefit``: start from a fit on a
-        subsample (:meth:`_prefit`) where that has fewer rows. ``sampled [E]``: experiments whose LOO is
-        estimated on a sample of query rows (never polished). Every choice is made per experiment (whether
-        to polish, to prefit, the tolerance), so an experiment's fit depends on its own data only. Returns
-        the first phase's result, the polish's (or None), the subsample fit's evaluations and
-        ``polished [E·P]``.
-        """
-        e, nmax, _ = x.shape
-        p = self._groups
-        q0 = theta0.reshape(e * p, 3).double()
-        lo2, hi2 = lo.reshape(e * p, 3).double(), hi.reshape(e * p, 3).double()
-        # the float64 polish sees the data exactly (y centred in float64, not rounded to the data's dtype)
-        valid = torch.arange(nmax)[None, :] < n[:, None]
-        y64 = yc.double() if y_exact is None else y_exact.double()
-        y64 = torch.where(valid[..., None], y64 - masked_mean_std(y64, valid)[0], torch.zeros((), dtype=torch.float64))
-        data = {x.dtype: (x, yc), torch.float64: (x.double(), y64)}
-        row_ok = (qidx >= 0) & (n[:, None] >= 2)
-        count = row_ok.sum(1).clamp_min(1).double()[:, None]  # [E, 1]
-        threads = self._threads()
-
-        def make_objective(kdt: torch.dtype) -> Any:
-            layouts: dict[tuple[int, ...], tuple[Layout, torch.Tensor]] = {}
-
-            def objective(theta: torch.Tensor, active: torch.Tensor) -> tuple[torch.Tensor, ...]:
-                log_s = theta.view(e, p, 3)
-                s = log_s.exp()
-                dims = sort_dim(s, var)
-                key = tuple(dims.tolist())
-                if key not in layouts:
-                    lay = sorted_layout(*data[kdt], n, dims, kdt)
-                    sq = torch.where(qidx >= 0, lay.rank.gather(1, qidx.clamp_min(0)), -1)
-                    layouts[key] = (lay, sq)
-                lay, sq = layouts[key]
-                sq = torch.where(row_ok, sq, -1)
-                sums = kern.loss_sums(sq, lay.xt, lay.yt, n, s.to(kdt), threads=threads, active=active.view(e, p))
-                # per group: Σ r², Σ r J, Σ (J Jᵀ + r H) over rows and the group's outputs
-                scale = (0.5 if p == 1 else 1.0) / count
-                f = sums[..., 0] * scale
-                g = sums[..., 1:4] * (2 * scale)[..., None]
-                h = sums[..., 4:][..., _PAIR_INDEX] * (2 * scale)[..., None, None]
-                return f.reshape(e * p), g.reshape(e * p, 3), h.reshape(e * p, 3, 3)
-
-            return objective
-
-        queries = row_ok.sum(1)  # [E]
-        polish_e = ~sampled & (queries * n * p <= _POLISH_PAIRS) & (self.max_iter > 0)
-        polish = polish_e.repeat_interleave(p)  # [E·P]
-        prefit_evals = 0
-        do_prefit = polish_e & (n > 2 * _PREFIT_ROWS) if prefit else torch.zeros(e, dtype=torch.bool)
-        if bool(do_prefit.any()):
-            start, prefit_evals = self._prefit(x, yc, n, var, theta0, lo, hi, kern)
-            start = torch.minimum(torch.maximum(start.reshape(e * p, 3).double(), lo2), hi2)
-            q0 = torch.where(do_prefit.repeat_interleave(p)[:, None], start, q0)
-        # with a polish to follow, the first phase only has to land in the optimum's quadratic basin
-        tol32 = torch.where(polish, max(self.tol, 1e-3), self.tol).double()
-        res = minimize_newton(
-            make_objective(x.dtype), q0, lo2, hi2, max_iter=self.max_iter, tol=tol32, max_step=_MAX_STEP
-        )
-        if not bool(polish.any()):
-            return res, None, prefit_evals, polish
-        fine = minimize_newton(
-            make_objective(torch.float64), res.x, lo2, hi2, max_iter=min(self.max_iter, 5),
-            tol=min(self.tol, 1e-10), stall=1e-15, decrement=1e-14, active=polish,
-        )
-        return res, fine, prefit_evals, polish
-
-    def _prefit(
-        self,
-        x: torch.Tensor,
-        yc: torch.Tensor,
-        n: torch.Tensor,
-        var: torch.Tensor,
-        theta0: torch.Tensor,
-        lo: torch.Tensor,
-        hi: torch.Tensor,
-        kern: backends.Backend,
-    ) -> tuple[torch.Tensor, int]:
-        """A starting ``log s [E, P, 3]`` from a loose fit on an evenly strided subsample.
-
-        Experiments with more than ``2 · _PREFIT_ROWS`` rows use ``_PREFIT_ROWS`` of them (rows
-        ``⌊k n / m⌋``, so each experiment's subsample depends only on its own data), the others all rows;
-        the subsample's optimum is moved by the normal-reference scaling ``s ∝ n^(2/7)``. Also returns
-        the number of (subsample) objective evaluations.
-        """
-        e = x.shape[0]
-        width = 2 * _PREFIT_ROWS
-        big = n > width
-        m = torch.where(big, _PREFIT_ROWS, n)
-        k = torch.arange(width)[None, :]
-        idx = torch.where(big[:, None], (k * n[:, None]) // _PREFIT_ROWS, k).clamp(max=x.shape[1] - 1)
-        idx = torch.where(k < m[:, None], idx, 0)
-        xs = x.gather(1, idx[..., None].expand(e, width, 3))
-        ys = yc.gather(1, idx[..., None].expand(e, width, 2))
-        qidx = torch.where(k < m[:, None], k, -1).expand(e, width)
-        tol, self.tol = self.tol, 1e-2
-        try:
-            res, _, _, _ = self._minimise(xs, ys, m, var, qidx, theta0, lo, hi, kern=kern,
-                                          sampled=torch.ones(e, dtype=torch.bool))
-        finally:
-            self.tol = tol
-        shift = (2.0 / 7.0) * torch.log(n.clamp_min(1).double() / m.clamp_min(1).double())
-        return res.x.view(e, self._groups, 3) + shift[:, None, None], res.evaluations
-
     # ------------------------------------------------------------------ API
     def fit(
         self,
@@ -435,16 +288,18 @@ class KernelRegressor(nn.Module):
         else:  # normal-reference bandwidth (what statsmodels starts cv_ls from): h = 1.06 σ n^(-1/7)
             h = 1.06 * std.squeeze(1) * n.clamp_min(1).to(dt)[:, None] ** (-1.0 / 7.0)
             theta0 = torch.log(0.5 / h**2)[:, None, :].expand(e, p, 3)
-        qidx = self._query_rows(n, nmax, self.max_loo_queries)
+        qidx = query_rows(n, nmax, self.max_loo_queries, seed=self.seed)
         limit = self.max_loo_queries
         sampled = n > limit if limit is not None else torch.zeros(e, dtype=torch.bool)
 
         self._fit_threads = torch.get_num_threads()
+        settings = FitSettings(p, self.max_iter, self.tol, self._threads())
         try:
             compiled = kern.name != "torch"
             with torch.no_grad(), intra_op_threads(1) if compiled else contextlib.nullcontext():
-                res, polish, prefit_evals, polished = self._minimise(
-                    x, yc, n, var, qidx, theta0, lo, hi, kern=kern, sampled=sampled, prefit=cold, y_exact=y
+                res, polish, prefit_evals, polished = minimise(
+                    x, yc, n, var, qidx, theta0, lo, hi, settings=settings, kern=kern, sampled=sampled, prefit=cold,
+                    y_exact=y,
                 )
         finally:
             self._fit_threads = None
@@ -551,7 +406,7 @@ class KernelRegressor(nn.Module):
         ymean, _ = masked_mean_std(y, valid)
         yc = torch.where(valid[..., None], y - ymean, torch.zeros((), dtype=x.dtype))
         self._loo_draws += 1  # each call draws a new sample (fits use draw 0)
-        qidx = self._query_rows(n, x.shape[1], max_queries, draw=self._loo_draws)
+        qidx = query_rows(n, x.shape[1], max_queries, seed=self.seed, draw=self._loo_draws)
         var = masked_mean_std(x, valid)[1].squeeze(1) ** 2
         lay = sorted_layout(x, yc, n, sort_dim(log_s.detach().exp().to(x.dtype), var), x.dtype)
         sq = torch.where(qidx >= 0, lay.rank.gather(1, qidx.clamp_min(0)), -1)
