@@ -67,6 +67,29 @@ def test_eval_of_a_kernel_policy_whose_lengths_were_edited_is_refused(kernel_pol
     one_line_error(code, err, "regressor.pt: fails its sha256 check against policy.json")
 
 
+def test_a_re_signed_kernel_state_with_lengths_past_the_data_is_refused(kernel_policy, tmp_path, capsys):
+    # row 1 with the manifest re-signed too: the kernel's load_state_dict (issue 10) checks the lengths
+    d = _copy(kernel_policy, tmp_path / "p")
+    state = torch.load(d / "regressor.pt", weights_only=True)
+    state["lengths"] = torch.full_like(state["lengths"], 10**5)
+    torch.save(state, d / "regressor.pt")
+    resign(d)
+    code, err = cli(["eval", d], capsys)
+    one_line_error(code, err, "regressor.pt: state refused by KernelRegressor", "lengths")
+
+
+@pytest.mark.xfail(raises=OverflowError, strict=True,
+                   reason="found by fuzzing: KernelRegressor._configure lets int(inf) raise OverflowError, which "
+                   "load_state_dict does not turn into its ValueError (aopi_torch/regressors/kernel.py, issue 10's)")
+def test_the_kernel_state_refuses_an_infinite_config_value(kernel_policy):
+    from aopi_torch.regressors import make
+
+    state = torch.load(kernel_policy / "regressor.pt", weights_only=True)
+    state["config"]["max_iter"] = math.inf
+    with pytest.raises(ValueError):
+        make("kernel").load_state_dict(state)
+
+
 @pytest.mark.parametrize("offset", [0.2, 0.5, 0.8, -1])
 def test_one_changed_byte_of_regressor_pt_is_refused(kernel_policy, tmp_path, capsys, offset):
     # row 2: one byte of the bandwidth changed gave 10 % success instead of 80 %, silently
