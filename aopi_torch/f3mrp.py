@@ -32,12 +32,9 @@ from tensordict import TensorDict
 
 from .operators import POSITIONING, Operator, OperatorContext, apply_operators, as_bounds
 
-try:
-    from .dataset import Source
+from .dataset import Source
 
-    _CORRECTION: int = Source.CORRECTION
-except ImportError:  # pragma: no cover - the Dataset module is built in parallel; contract value
-    _CORRECTION = 1
+_CORRECTION: int = Source.CORRECTION
 
 __all__ = [
     "ADVICE_KEYS",
