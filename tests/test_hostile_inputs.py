@@ -78,10 +78,8 @@ def test_a_re_signed_kernel_state_with_lengths_past_the_data_is_refused(kernel_p
     one_line_error(code, err, "regressor.pt: state refused by KernelRegressor", "lengths")
 
 
-@pytest.mark.xfail(raises=OverflowError, strict=True,
-                   reason="found by fuzzing: KernelRegressor._configure lets int(inf) raise OverflowError, which "
-                   "load_state_dict does not turn into its ValueError (aopi_torch/regressors/kernel.py, issue 10's)")
 def test_the_kernel_state_refuses_an_infinite_config_value(kernel_policy):
+    # found by fuzzing: KernelRegressor._configure's int(inf) raised OverflowError past load_state_dict
     from aopi_torch.regressors import make
 
     state = torch.load(kernel_policy / "regressor.pt", weights_only=True)

@@ -463,7 +463,7 @@ class KernelRegressor(nn.Module):
             cfg["inv_bandwidth_bounds"] = tuple(cfg["inv_bandwidth_bounds"])
             probe = KernelRegressor.__new__(KernelRegressor)
             KernelRegressor._configure(probe, **cfg)  # validates without touching self
-        except (TypeError, ValueError) as err:
+        except (TypeError, ValueError, OverflowError) as err:
             raise ValueError(f"KernelRegressor state_dict config is invalid: {err}") from None
         batched, draws = state.get("batched"), state.get("loo_draws", 0)
         if not isinstance(batched, bool) or not isinstance(draws, int) or draws < 0:
