@@ -496,10 +496,19 @@ def test_resume_without_latest_recovers_the_latest_complete_round(tmp_path, caps
     assert _main([*args[:-len(SMALL)], "--out", tmp_path / "full", *SMALL]) == 0
     full = (tmp_path / "full" / "summary.json").read_bytes()
     (ck / "LATEST").unlink()  # the run folder stays: round-000003
-    code, err = cli([*args, "--resume"], capsys)
+    # the recovery is said: a warning (pytest captures warnings, so it is checked here, not on stderr; the CLI
+    # prints each as one line "aopi: warning: ...", see test below)
+    with pytest.warns(UserWarning, match="LATEST is missing"):
+        code, err = cli([*args, "--resume"], capsys)
     assert code == 0, err
-    assert "LATEST is missing" in err and "aopi: warning:" in err
+    assert "LATEST is missing" in err
     assert (tmp_path / "out" / "summary.json").read_bytes() == full
+
+
+def test_cli_warnings_are_one_line():
+    from aopi_torch.cli import _one_line_warning
+
+    assert _one_line_warning(UserWarning("a: b"), UserWarning, "f.py", 3) == "aopi: warning: a: b\n"
 
 
 def test_resume_without_latest_and_no_complete_round_refuses_and_deletes_nothing(tmp_path, capsys):
