@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import argparse
 import json
 
 import pytest
@@ -35,6 +36,11 @@ def test_seed_and_practice_run_parsing():
     assert parse_seeds("5") == [0, 1, 2, 3, 4]
     assert parse_seeds("3,7,11") == [3, 7, 11]
     assert parse_seeds("7,") == [7]
+    assert parse_seeds("0-9") == list(range(10)) and parse_seeds("100-199,7") == [*range(100, 200), 7]
+    assert parse_seeds("5-5") == [5]
+    for bad in ("9-3", "1-2-3", "a-b", "-3", "0-4,2", "0-99999", ","):
+        with pytest.raises(argparse.ArgumentTypeError):
+            parse_seeds(bad)
     assert parse_practice_runs("fb=60,fb_h=59,m_demo=51") == {"fb": 60, "fb_h": 59, "m_demo": 51}
     assert parse_goal_bounds("1,6,-3,3,-1,1") == [[1.0, 6.0], [-3.0, 3.0], [-1.0, 1.0]]
     assert parse_goal_bounds("compact")[0] == [1.0, 3.5] and parse_goal_bounds("default") is None

@@ -30,15 +30,32 @@ __all__ = [
 
 
 def parse_seeds(text: str) -> list[int]:
-    """``"5"`` → ``[0, 1, 2, 3, 4]``; ``"3,7,11"`` → ``[3, 7, 11]`` (``"7,"`` → ``[7]``).
+    """``"5"`` → ``[0, 1, 2, 3, 4]``; ``"3,7,11"`` → ``[3, 7, 11]`` (``"7,"`` → ``[7]``); ranges, inclusive, alone or
+    mixed with single seeds: ``"0-9"``, ``"100-199,7"``.
 
-    >>> parse_seeds("3"), parse_seeds("3,7,11")
-    ([0, 1, 2], [3, 7, 11])
+    >>> parse_seeds("3"), parse_seeds("3,7,11"), parse_seeds("2-4,9")
+    ([0, 1, 2], [3, 7, 11], [2, 3, 4, 9])
     """
     text = text.strip()
+    form = "--seeds takes a count (5), a comma-separated list (3,7,11) or ranges (0-9, 100-199,7)"
     try:
-        if "," in text:
-            seeds = [int(t) for t in text.split(",") if t.strip()]
+        if "," in text or "-" in text:
+            seeds: list[int] = []
+            for tok in (t.strip() for t in text.split(",")):
+                if not tok:
+                    continue
+                lo, dash, hi = tok.partition("-")
+                if not dash:
+                    seeds.append(int(tok))
+                    continue
+                if not (lo.strip().isdigit() and hi.strip().isdigit()):
+                    raise ValueError
+                a, b = int(lo), int(hi)
+                if a > b:
+                    raise argparse.ArgumentTypeError(f"--seeds range {tok!r} runs backwards")
+                if b - a + 1 > MAX_SEEDS or len(seeds) + b - a + 1 > MAX_SEEDS:
+                    raise argparse.ArgumentTypeError(f"--seeds lists more than {MAX_SEEDS} seeds")
+                seeds.extend(range(a, b + 1))
             if not seeds:
                 raise ValueError
             if len(seeds) > MAX_SEEDS:
@@ -51,9 +68,7 @@ def parse_seeds(text: str) -> list[int]:
                 raise argparse.ArgumentTypeError(f"--seeds N needs N <= {MAX_SEEDS}, got {text[:40]}")
             seeds = list(range(n))
     except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"--seeds takes a count (5) or a comma-separated list (3,7,11), got {text!r}"
-        ) from None
+        raise argparse.ArgumentTypeError(f"{form}, got {text[:60]!r}") from None
     if len(set(seeds)) != len(seeds):
         raise argparse.ArgumentTypeError(f"--seeds must be distinct, got {text[:60]!r}")
     if any(s < 0 or s > MAX_SEED for s in seeds):
@@ -124,8 +139,9 @@ def add_experiment_args(p: argparse.ArgumentParser, *, default_seeds: str | None
     """Options shared by ``reproduce``, ``train`` and ``teach`` (``default_seeds=None``: no ``--seeds``; the
     caller adds its own seed option)."""
     if default_seeds is not None:
-        p.add_argument("--seeds", type=parse_seeds, default=parse_seeds(default_seeds), metavar="N|S1,S2,...",
-                       help=f"number of seeds (0..N-1) or a comma-separated list (default {default_seeds})")
+        p.add_argument("--seeds", type=parse_seeds, default=parse_seeds(default_seeds), metavar="N|S1,S2,...|A-B",
+                       help=f"number of seeds (0..N-1), a comma-separated list, or inclusive ranges mixed with "
+                       f"seeds, e.g. 0-9 or 100-199,7 (default {default_seeds})")
     p.add_argument("--regressor", default="kernel", metavar="NAME",
                    help="policy derivation by registry name: kernel (default; eq. 1 with LOOCV-tuned Σ⁻¹), "
                    "knn, mlp, or one you registered")
