@@ -55,6 +55,7 @@ from tensordict import TensorDict
 
 from .checkpoint import RunState
 from .config import TrainConfig
+from .interactive import EFFORT_KEYS
 from .dataset import Dataset, Source
 from .experiments import GoalSets, experiment_names, make_goal_sets, mix_seeds  # re-exported
 from .logging import TensorBoardLogger
@@ -79,7 +80,7 @@ __all__ = [
 ]
 
 _SOURCE_NAMES = {int(s): s.name.lower() for s in Source}
-_EFF = {name: i for i, name in enumerate(__import__("aopi_torch.interactive", fromlist=["EFFORT_KEYS"]).EFFORT_KEYS)}
+_EFF = {name: i for i, name in enumerate(EFFORT_KEYS)}  # column of each effort counter
 # counter-noise streams (envs.noise): key = mix_key(seed, stream, count)
 _STREAM_DEMO, _STREAM_PRACTICE, _STREAM_EVAL = 1, 2, 3
 

@@ -243,12 +243,6 @@ class HumanTeacher:
             return {"phase": self._phase, "version": self._version, "status": dict(self._status),
                     "pending": pending}
 
-    def operator_table(self) -> list[dict[str, Any]]:
-        """The operator menu: index (the key that picks it), name, kind, parameter names, description."""
-        return [{"index": i, "key": str(i + 1) if i < 9 else "", "name": op.name, "kind": op.kind,
-                 "params": list(op.params), "summary": op.summary, "doc": op.doc}
-                for i, op in enumerate(self.operators)]
-
     def execution(self) -> dict[str, Any]:
         """The execution waiting for advice (path, goal, errors, ...); :class:`Refused` (409) when none."""
         with self._cond:

@@ -161,13 +161,15 @@ def test_a_person_teaches_through_the_page(browser, tmp_path):
         page.keyboard.press("9")
         assert "selected" in page.get_by_test_id("op-stop_all_motion").get_attribute("class")
         page.keyboard.press(" ")
-        t0 = time.monotonic()
-        time.sleep(1.0)
-        at = int(page.get_by_test_id("timeline").input_value())
+        page.wait_for_function("Number(document.querySelector('[data-testid=timeline]').value) > 10")
         page.keyboard.press(" ")
-        elapsed = time.monotonic() - t0
         assert "play" in page.get_by_test_id("play").inner_text()
-        assert abs(at - 30 * elapsed) <= 8  # 30 samples a second, as recorded
+        # playback follows the recorded time stamps: the sample shown is the last one stamped at or before the
+        # playback clock (no wall-clock assertion here)
+        clock_s = page.evaluate("S.t")
+        at = int(page.get_by_test_id("timeline").input_value())
+        stamps = teach.api("execution").json()["time_s"]
+        assert at == max(i for i, ts in enumerate(stamps) if ts <= clock_s + 1e-9)
         m = n_vertices(page, "ground-path")
         xa, ya = vertex_xy(page, m // 3)
         xb, yb = vertex_xy(page, m // 3 + 10)
