@@ -5,6 +5,11 @@
   per-output Σ⁻¹, an unchanged experiment that is not re-fitted);
 - experiments whose Newton problems have stopped leave the batch: the backend is asked for exactly the
   rows the separate fits ask for, not for the whole batch at every evaluation of the slowest one;
+- experiments that hold the same rows and start are fitted once: a batch with copies gives the bits of the batch
+  without them, and the backend is asked for the rows of the distinct experiments only; copies that differ in
+  one bit of one row (or of the start, or in the sign of a zero) are fitted on their own;
+- a Newton step rebuilds the k-d layout only of the experiments whose layout key moved, once per distinct
+  (rows, key): the restarts of a cold fit share their experiment's layouts;
 - the warm Newton decrement is the constant docs/scaling.md gives with its tuning evidence.
 """
 
@@ -121,3 +126,77 @@ def test_converged_experiments_leave_the_batch(config: str, monkeypatch: pytest.
 def test_warm_decrement_is_the_documented_constant() -> None:
     doc = (Path(__file__).resolve().parents[1] / "docs" / "scaling.md").read_text(encoding="utf-8")
     assert f"_WARM_DECREMENT = {kfit._WARM_DECREMENT:g}" in doc
+
+
+def _copies(obs: torch.Tensor, act: torch.Tensor, order: list[int]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    return obs[order].clone(), act[order].clone(), N_FIRST[order].clone()
+
+
+@pytest.mark.parametrize("config", ["shared", "sampled"])
+def test_copies_of_an_experiment_are_fitted_once(config: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    kw = CONFIGS[config]
+    obs, act = _data()
+    rec = _Recorder(monkeypatch)
+    distinct = KernelRegressor(**kw)
+    rep_d = distinct.fit(obs[[0, 2]], act[[0, 2]], lengths=N_FIRST[[0, 2]])
+    want = rec.take()
+    o, a, n = _copies(obs, act, [0, 2, 0, 0, 2])
+    reg = KernelRegressor(**kw)
+    rep = reg.fit(o, a, lengths=n)
+    assert rec.take() == want  # the copies cost nothing
+    for e, src in enumerate([0, 1, 0, 0, 1]):
+        assert torch.equal(reg.log_inv_bandwidth[e], distinct.log_inv_bandwidth[src]), (config, e)
+        assert torch.equal(rep.fit_error[e], rep_d.fit_error[src])
+    # a later fit where one copy grew and the others did not: the grown one alone is fitted again
+    n2 = n.clone()
+    n2[3] += 40
+    rep2 = reg.fit(o, a, lengths=n2)
+    assert rep2.extra["refitted"].tolist() == [False, False, False, True, False]
+
+
+def test_copies_that_differ_in_one_bit_are_fitted_apart(monkeypatch: pytest.MonkeyPatch) -> None:
+    obs, act = _data()
+    rec = _Recorder(monkeypatch)
+    for change in ("obs", "act", "zero"):
+        o, a, n = _copies(obs, act, [0, 0])
+        if change == "obs":
+            o[1, 7, 2] = torch.nextafter(o[1, 7, 2], torch.tensor(1e9))
+        elif change == "act":
+            a[1, int(n[1]) - 1, 0] = torch.nextafter(a[1, int(n[1]) - 1, 0], torch.tensor(-1e9))
+        else:
+            o[0, 3, 1], o[1, 3, 1] = 0.0, -0.0
+        alone = []
+        for e in range(2):
+            reg = KernelRegressor()
+            reg.fit(o[e : e + 1], a[e : e + 1], lengths=n[e : e + 1])
+            alone.append((reg, rec.take()))
+        reg = KernelRegressor()
+        reg.fit(o, a, lengths=n)
+        assert rec.take() == tuple(map(sum, zip(alone[0][1], alone[1][1]))), change  # both fitted
+        for e in range(2):
+            assert torch.equal(reg.log_inv_bandwidth[e], alone[e][0].log_inv_bandwidth[0]), change
+
+
+def test_a_newton_step_reorders_only_the_experiments_whose_key_moved(monkeypatch: pytest.MonkeyPatch) -> None:
+    from aopi_torch.regressors.kernel import index
+
+    calls: list[int] = []
+    inner = index.kd_order
+
+    def counted(x: torch.Tensor, lengths: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
+        calls.append(int(x.shape[0]))
+        return inner(x, lengths, scale)
+
+    monkeypatch.setattr(index, "kd_order", counted)
+    rec = _Recorder(monkeypatch)
+    obs, act = _data()
+    reg = KernelRegressor()
+    reg.fit(obs, act, lengths=N_FIRST)  # cold: prefit, first phase, polish, 13 restarts per experiment
+    handed, _ = rec.take()
+    # every experiment handed to the backend needs its layout; rebuilding the batch's at each new key costs more
+    # orders than that (516 against 408 here), keeping each experiment's and sharing them among its restarts
+    # under half (143)
+    assert 2 * sum(calls) < handed, (sum(calls), handed)
+    alone = KernelRegressor()
+    alone.fit(obs[:1], act[:1], lengths=N_FIRST[:1])
+    assert torch.equal(reg.log_inv_bandwidth[0], alone.log_inv_bandwidth[0])

@@ -21,7 +21,7 @@ import torch
 from .._inputs import masked_mean_std
 from . import backends
 from .index import spatial_layout
-from .layout import Layout, layout_key
+from .layout import layout_key
 from .newton import MinimizeResult, minimize_newton
 
 __all__ = ["FitSettings", "minimise", "query_rows"]
@@ -112,6 +112,7 @@ def minimise(
     early_stop: bool = True,
     frozen: torch.Tensor | None = None,
     polish_pairs: int = _POLISH_PAIRS,
+    source: torch.Tensor | None = None,
 ) -> tuple[MinimizeResult, MinimizeResult | None, int, torch.Tensor]:
     """Minimise the LOO error over ``log s`` from ``theta0 [E, P, 3]`` within ``[lo, hi]``.
 
@@ -123,6 +124,8 @@ def minimise(
     ``early_stop``: a warm-started (not ``prefit``) problem without a polish also stops once its Newton
     decrement is below ``_WARM_DECREMENT`` of its loss. ``frozen [E]``: experiments not to fit (they come
     back at ``theta0``, unevaluated). ``polish_pairs``: the largest full LOO (kernel pairs) that is polished.
+    ``source [E]``: experiments with one source hold the same rows (``x``, ``yc``, ``n``), so they share
+    their layouts (default: every experiment its own).
     A ``prefit`` (cold) fit of at most ``_RESTART_PAIRS`` pairs then restarts from a fixed grid around its
     optimum (:func:`_restart`). Returns
     the first phase's result, the polish's (or None), the subsample fit's evaluations and
@@ -141,21 +144,39 @@ def minimise(
     count = row_ok.sum(1).clamp_min(1).double()[:, None]  # [E, 1]
     threads = settings.threads
 
+    src = torch.arange(e) if source is None else source
+
     def make_objective(kdt: torch.dtype) -> Any:
-        layouts: dict[tuple[int, ...], tuple[Layout, torch.Tensor]] = {}
+        xs, ys = data[kdt]
+        # each experiment's layout, rebuilt only for the experiments whose key moved (one k-d order per
+        # distinct (source, key): problems of one source hold the same rows)
+        key = torch.full((e,), -1, dtype=torch.int64)
+        cache: dict[str, torch.Tensor] = {}
+
+        def layout(dims: torch.Tensor, want: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+            stale = want & (dims != key)
+            if bool(stale.any()):
+                idx = stale.nonzero().squeeze(1)
+                pairs = torch.stack([src[idx], dims[idx]], 1)
+                uniq, inv = torch.unique(pairs, dim=0, return_inverse=True)
+                first = torch.full((uniq.shape[0],), idx.numel(), dtype=torch.int64).scatter_reduce(
+                    0, inv, torch.arange(idx.numel()), "amin")
+                rep = idx[first]
+                lay = spatial_layout(xs[rep], ys[rep], n[rep], dims[rep], kdt)
+                sq_new = torch.where(qidx[idx] >= 0, lay.rank[inv].gather(1, qidx[idx].clamp_min(0)), -1)
+                if not cache:
+                    cache["xt"] = torch.zeros((e, *lay.xt.shape[1:]), dtype=kdt)
+                    cache["yt"] = torch.zeros((e, *lay.yt.shape[1:]), dtype=kdt)
+                    cache["sq"] = torch.full_like(qidx, -1)
+                cache["xt"][idx], cache["yt"][idx], cache["sq"][idx] = lay.xt[inv], lay.yt[inv], sq_new
+                key[idx] = dims[idx]
+            return cache["xt"], cache["yt"], torch.where(row_ok, cache["sq"], -1)
 
         def objective(theta: torch.Tensor, active: torch.Tensor) -> tuple[torch.Tensor, ...]:
             log_s = theta.view(e, p, 3)
             s = log_s.exp()
-            dims = layout_key(s)
-            key = tuple(dims.tolist())
-            if key not in layouts:
-                lay = spatial_layout(*data[kdt], n, dims, kdt)
-                sq = torch.where(qidx >= 0, lay.rank.gather(1, qidx.clamp_min(0)), -1)
-                layouts[key] = (lay, sq)
-            lay, sq = layouts[key]
-            sq = torch.where(row_ok, sq, -1)
-            sums = _active_sums(kern, active.view(e, p), sq, lay.xt, lay.yt, n, s.to(kdt), threads=threads)
+            xt, yt, sq = layout(layout_key(s), active.view(e, p).any(1))
+            sums = _active_sums(kern, active.view(e, p), sq, xt, yt, n, s.to(kdt), threads=threads)
             # per group: Σ r², Σ r J, Σ (J Jᵀ + r H) over rows and the group's outputs
             scale = (0.5 if p == 1 else 1.0) / count
             f = sums[..., 0] * scale
@@ -173,7 +194,7 @@ def minimise(
     prefit_evals = 0
     do_prefit = polish_e & (n > 2 * _PREFIT_ROWS) if prefit else torch.zeros(e, dtype=torch.bool)
     if bool(do_prefit.any()):
-        start, prefit_evals = _prefit(x, yc, n, var, theta0, lo, hi, settings=settings, kern=kern)
+        start, prefit_evals = _prefit(x, yc, n, var, theta0, lo, hi, settings=settings, kern=kern, source=src)
         start = torch.minimum(torch.maximum(start.reshape(e * p, 3).double(), lo2), hi2)
         q0 = torch.where(do_prefit.repeat_interleave(p)[:, None], start, q0)
     # with a polish to follow, the first phase only has to land in the optimum's quadratic basin
@@ -194,7 +215,7 @@ def minimise(
     if bool(restart_e.any()):
         best = res.x if fine is None else torch.where(polish[:, None], fine.x, res.x)
         res, fine, evals = _restart(x, yc, n, var, qidx, best.view(e, p, 3), lo, hi, restart_e, res, fine, polish,
-                                    settings=settings, kern=kern, y_exact=y_exact)
+                                    settings=settings, kern=kern, y_exact=y_exact, source=src)
         polish = polish | restart_e.repeat_interleave(p)
     return res, fine, prefit_evals, polish
 
@@ -216,6 +237,7 @@ def _restart(
     settings: FitSettings,
     kern: backends.Backend,
     y_exact: torch.Tensor | None,
+    source: torch.Tensor,
 ) -> tuple[MinimizeResult, MinimizeResult, int]:
     """Deterministic multi-start for experiments ``which [E]``: Newton (then a float64 polish) from
     ``centre [E, P, 3]`` and from ``centre ± step`` along each input for each step of ``_RESTART_STEPS`` (13
@@ -238,7 +260,7 @@ def _restart(
     r2, f2, _, pol2 = minimise(
         pick(x), pick(yc), pick(n), pick(var), pick(qidx), starts, pick(lo), pick(hi),
         settings=settings, kern=kern, sampled=torch.zeros(rep.numel(), dtype=torch.bool), y_exact=y_ex,
-        early_stop=False, polish_pairs=_RESTART_PAIRS,
+        early_stop=False, polish_pairs=_RESTART_PAIRS, source=source[rep],
     )
     assert f2 is not None and bool(pol2.all())
     fx = f2.x.view(grid, k, p, 3)
@@ -269,6 +291,7 @@ def _prefit(
     *,
     settings: FitSettings,
     kern: backends.Backend,
+    source: torch.Tensor,
 ) -> tuple[torch.Tensor, int]:
     """A starting ``log s [E, P, 3]`` from a loose fit on an evenly strided subsample.
 
@@ -288,6 +311,6 @@ def _prefit(
     ys = yc.gather(1, idx[..., None].expand(e, width, 2))
     qidx = torch.where(k < m[:, None], k, -1).expand(e, width)
     res, _, _, _ = minimise(xs, ys, m, var, qidx, theta0, lo, hi, settings=settings._replace(tol=1e-2), kern=kern,
-                            sampled=torch.ones(e, dtype=torch.bool), early_stop=False)
+                            sampled=torch.ones(e, dtype=torch.bool), early_stop=False, source=source)
     shift = (2.0 / 7.0) * torch.log(n.clamp_min(1).double() / m.clamp_min(1).double())
     return res.x.view(e, settings.groups, 3) + shift[:, None, None], res.evaluations

@@ -63,6 +63,38 @@ class KernelPolicy(NamedTuple):
     ymean: torch.Tensor
 
 
+def _distinct_experiments(
+    x: torch.Tensor, y: torch.Tensor, n: torch.Tensor, theta0: torch.Tensor, frozen: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``uniq [U]``, ``inv [E]``: the first experiment of each class of bit-identical (valid rows of ``x``, ``y``,
+    ``n``, start ``theta0``, ``frozen``) and each experiment's class; ``x[uniq][inv]`` is ``x`` on the valid rows."""
+    e = x.shape[0]
+    bits = {torch.float32: torch.int32, torch.float64: torch.int64}
+    x, y, theta0 = (t.view(bits[t.dtype]) if t.dtype in bits else t for t in (x, y, theta0))  # -0.0 is not 0.0
+    inv = torch.empty(e, dtype=torch.int64)
+    firsts: list[int] = []
+    groups: dict[tuple[int, bool], list[int]] = {}  # (rows, frozen) -> the classes' first experiments
+    for i, (ni, fi) in enumerate(zip(n.tolist(), frozen.tolist())):
+        cands = groups.setdefault((ni, fi), [])
+        for j in cands:
+            if torch.equal(theta0[j], theta0[i]) and torch.equal(x[j, :ni], x[i, :ni]) and \
+                    torch.equal(y[j, :ni], y[i, :ni]):
+                inv[i] = inv[j]
+                break
+        else:
+            inv[i] = len(firsts)
+            firsts.append(i)
+            cands.append(i)
+    return torch.tensor(firsts, dtype=torch.int64), inv
+
+
+def _expand(r: MinimizeResult, inv: torch.Tensor, p: int) -> MinimizeResult:
+    """A result over the distinct experiments' ``U · P`` problems, copied out to every experiment's (``inv [E]``)."""
+    e = inv.numel()
+    return MinimizeResult(r.x.view(-1, p, 3)[inv].reshape(e * p, 3), r.f.view(-1, p)[inv].reshape(e * p),
+                          r.converged.view(-1, p)[inv].reshape(e * p), r.iterations, r.evaluations)
+
+
 @register("kernel")
 class KernelRegressor(nn.Module):
     """Eq. 1 kernel regression with Σ⁻¹ = diag(s) learned by leave-one-out cross-validation.
@@ -272,15 +304,23 @@ class KernelRegressor(nn.Module):
                                  torch.ones(e * p, dtype=torch.bool), 0, 0)
             polish, prefit_evals, polished = None, 0, torch.zeros(e * p, dtype=torch.bool)
         else:
+            # experiments with the same rows, start and frozen flag have the same fit (each experiment's fit is a
+            # function of its own data): each is fitted once, its copies take the result
+            uniq, inv = _distinct_experiments(x, y, n, theta0, same)
+            u = uniq if uniq.numel() < e else None
+            sub = (lambda t: t[u]) if u is not None else (lambda t: t)  # noqa: E731
             try:
                 compiled = kern.name != "torch"
                 with torch.no_grad(), intra_op_threads(1) if compiled else contextlib.nullcontext():
                     res, polish, prefit_evals, polished = minimise(
-                        x, yc, n, var, qidx, theta0, lo, hi, settings=settings, kern=kern, sampled=sampled,
-                        prefit=cold, y_exact=y, frozen=same,
+                        sub(x), sub(yc), sub(n), sub(var), sub(qidx), sub(theta0), sub(lo), sub(hi), settings=settings,
+                        kern=kern, sampled=sub(sampled), prefit=cold, y_exact=sub(y), frozen=sub(same),
                     )
             finally:
                 self._fit_threads = None
+            if u is not None:
+                res, polish = _expand(res, inv, p), None if polish is None else _expand(polish, inv, p)
+                polished = polished.view(-1, p)[inv].reshape(e * p)
         iterations, evaluations = res.iterations, res.evaluations
         converged = res.converged
         if polish is not None:  # the polished problems take the float64 result

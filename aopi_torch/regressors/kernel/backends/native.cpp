@@ -658,33 +658,46 @@ void loo_impl(int64_t E, int64_t M, int64_t N, int64_t P, const int64_t* qidx, c
 // (the last one cut at len) is stably sorted along the input of largest extent² · scale (ties to the
 // lowest input). Comparisons and exactly rounded products only: numba_jit.kd_order gives the same order.
 void kd_order_impl(int64_t E, int64_t N, const double* x, const int64_t* len, const double* scale, int64_t* perm) {
+  // rows are moved as contiguous records (the three inputs and the row index), so the extents and the sort
+  // read memory in order; a stable sort's result is unique, so this is the order the index comparator gave
+  struct Row {
+    double v[3];
+    int64_t j;
+  };
+  std::vector<Row> rec;
   for (int64_t e = 0; e < E; ++e) {
     const double* xe = x + e * N * 3;
     const double* sc = scale + e * 3;
     int64_t* pe = perm + e * N;
-    for (int64_t j = 0; j < N; ++j) pe[j] = j;
     const int64_t n = len[e], nblk = (n + NB - 1) / NB;
+    rec.resize(static_cast<size_t>(n));
+    for (int64_t j = 0; j < n; ++j) rec[j] = Row{{xe[j * 3], xe[j * 3 + 1], xe[j * 3 + 2]}, j};
     int levels = 0;
     while ((int64_t{1} << levels) < nblk) ++levels;
     for (int t = 0; t < levels; ++t) {
       const int64_t rows = NB << (levels - t);
       for (int64_t a = 0; a < n; a += rows) {
         const int64_t b = std::min(n, a + rows);
+        double lo[3], hi[3];
+        for (int d = 0; d < 3; ++d) lo[d] = hi[d] = rec[a].v[d];
+        for (int64_t j = a + 1; j < b; ++j)
+          for (int d = 0; d < 3; ++d) {
+            const double v = rec[j].v[d];
+            lo[d] = v < lo[d] ? v : lo[d], hi[d] = v > hi[d] ? v : hi[d];
+          }
         int dim = 0;
         double best = -1.0;
         for (int d = 0; d < 3; ++d) {
-          double lo = xe[pe[a] * 3 + d], hi = lo;
-          for (int64_t j = a + 1; j < b; ++j) {
-            const double v = xe[pe[j] * 3 + d];
-            lo = v < lo ? v : lo, hi = v > hi ? v : hi;
-          }
-          const double span = hi > lo ? hi - lo : 0.0;
+          const double span = hi[d] > lo[d] ? hi[d] - lo[d] : 0.0;
           const double ext = span * span * sc[d];
           if (ext > best) best = ext, dim = d;
         }
-        std::stable_sort(pe + a, pe + b, [&](int64_t i, int64_t j) { return xe[i * 3 + dim] < xe[j * 3 + dim]; });
+        std::stable_sort(rec.begin() + a, rec.begin() + b,
+                         [dim](const Row& r, const Row& q) { return r.v[dim] < q.v[dim]; });
       }
     }
+    for (int64_t j = 0; j < n; ++j) pe[j] = rec[j].j;
+    for (int64_t j = n; j < N; ++j) pe[j] = j;
   }
 }
 
