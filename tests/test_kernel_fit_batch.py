@@ -8,6 +8,8 @@
 - experiments that hold the same rows and start are fitted once: a batch with copies gives the bits of the batch
   without them, and the backend is asked for the rows of the distinct experiments only; copies that differ in
   one bit of one row (or of the start, or in the sign of a zero) are fitted on their own;
+- predict's layouts after a fit are rebuilt only for the experiments that fit changed (copies share one), and are
+  the tensors a fresh build of every experiment's gives;
 - a Newton step rebuilds the k-d layout only of the experiments whose layout key moved, once per distinct
   (rows, key): the restarts of a cold fit share their experiment's layouts;
 - the warm Newton decrement is the constant docs/scaling.md gives with its tuning evidence.
@@ -200,3 +202,30 @@ def test_a_newton_step_reorders_only_the_experiments_whose_key_moved(monkeypatch
     alone = KernelRegressor()
     alone.fit(obs[:1], act[:1], lengths=N_FIRST[:1])
     assert torch.equal(reg.log_inv_bandwidth[0], alone.log_inv_bandwidth[0])
+
+
+@pytest.mark.parametrize("config", ["shared", "per_output"])
+def test_predict_layouts_carried_over_a_fit_are_those_built_afresh(config: str) -> None:
+    from aopi_torch.regressors.kernel.weights import centred_layout
+
+    kw = CONFIGS[config]
+    obs, act = _data()
+    o, a, n = _copies(obs, act, [0, 1, 0, 2, 3])
+    reg = KernelRegressor(**kw)
+    q = obs[[0, 1, 0, 2, 3], :64] + 0.05
+    reg.fit(o, a, lengths=n)
+    first = reg.predict(q)
+    for grow in ([0, 0, 40, 90, 0], [0, 0, 0, 0, 0], [25, 0, 0, 0, 60]):  # the copy of 0 grows, then nothing
+        n = n + torch.tensor(grow)
+        rep = reg.fit(o, a, lengths=n)
+        assert rep.extra["refitted"].tolist() == [g > 0 for g in grow]
+        got = reg.predict(q)
+        ymean, lay = reg._predict_centres()
+        want_mean, want = centred_layout(reg._x, reg._y, reg._len, reg.log_inv_bandwidth)
+        assert torch.equal(ymean, want_mean)
+        for name, g, w in zip(lay._fields, lay, want):
+            assert torch.equal(g, w), (config, grow, name)
+        fresh = KernelRegressor(**kw)
+        fresh.load_state_dict(reg.state_dict())
+        assert torch.equal(got, fresh.predict(q)), (config, grow)
+    assert not torch.equal(first, got)

@@ -42,7 +42,7 @@ from ..base import FitReport, register
 from . import autograd, backends
 from .backends import BackendName
 from .fit import FitSettings, minimise, query_rows
-from .layout import Layout
+from .layout import Layout, layout_key
 from .loo import loo_mse, loo_terms
 from .newton import MinimizeResult
 from .weights import centred_layout, kernel_weights
@@ -86,6 +86,39 @@ def _distinct_experiments(
             firsts.append(i)
             cands.append(i)
     return torch.tensor(firsts, dtype=torch.int64), inv
+
+
+def _carried_layout(
+    x: torch.Tensor, y: torch.Tensor, n: torch.Tensor, log_s: torch.Tensor,
+    plan: tuple[Any, torch.Tensor, torch.Tensor | None] | None,
+) -> tuple[torch.Tensor, Layout]:
+    """:func:`~.weights.centred_layout` of every experiment, built only for the experiments that need it: ``plan``
+    (from the last fit) = (the layouts of the fit before, ``(key, ymean, layout)`` or None; ``unchanged [E]``:
+    experiments whose rows and Σ⁻¹ that fit kept, so their layouts carry over; ``classes [E]`` or None: copies
+    of one experiment share its layout). The same tensors :func:`centred_layout` gives for the whole batch."""
+    e = x.shape[0]
+    if plan is None:
+        return centred_layout(x, y, n, log_s)
+    old, unchanged, classes = plan
+    if old is None and classes is None:
+        return centred_layout(x, y, n, log_s)
+    todo = torch.ones(e, dtype=torch.bool) if old is None else ~unchanged | (old[2].key != layout_key(log_s.detach().exp()))
+    cls = torch.arange(e) if classes is None else classes
+    idx = todo.nonzero().squeeze(1)
+    if old is not None:
+        ymean, lay = old[1].clone(), Layout(*(t.clone() for t in old[2]))
+    if idx.numel():
+        uniq, pos = torch.unique(cls[idx], return_inverse=True)
+        first = torch.full((uniq.numel(),), idx.numel(), dtype=torch.int64).scatter_reduce(
+            0, pos, torch.arange(idx.numel()), "amin")
+        rep = idx[first]
+        ym, new = centred_layout(x[rep], y[rep], n[rep], log_s[rep])
+        if old is None:
+            return ym[pos], Layout(*(t[pos] for t in new))
+        ymean[idx] = ym[pos]
+        for dst, src in zip(lay, new):
+            dst[idx] = src[pos]
+    return ymean, lay
 
 
 def _expand(r: MinimizeResult, inv: torch.Tensor, p: int) -> MinimizeResult:
@@ -164,6 +197,8 @@ class KernelRegressor(nn.Module):
         self._len: torch.Tensor | None = None  # [E]
         self._batched = False
         self._centres: tuple[Any, torch.Tensor, Layout] | None = None  # (key, ymean, layout) for predict
+        # what the last fit left for predict's next layouts: (the layouts before it, unchanged [E], copy classes [E])
+        self._centres_plan: tuple[Any, Any, torch.Tensor, torch.Tensor | None] | None = None
         self._fit_threads: int | None = None  # the caller's torch thread count, kept for the kernel
         # what the last fit saw and found: [E] LOO error, log Σ⁻¹ and the config (an experiment whose data,
         # Σ⁻¹ and config are unchanged since is not re-fitted)
@@ -299,6 +334,7 @@ class KernelRegressor(nn.Module):
 
         self._fit_threads = torch.get_num_threads()
         settings = FitSettings(p, self.max_iter, self.tol, self._threads())
+        classes: torch.Tensor | None = None  # each experiment's class of copies, where some are copies
         if bool(same.all()):
             res = MinimizeResult(theta0.reshape(e * p, 3).double(), torch.zeros(e * p, dtype=torch.float64),
                                  torch.ones(e * p, dtype=torch.bool), 0, 0)
@@ -319,6 +355,7 @@ class KernelRegressor(nn.Module):
             finally:
                 self._fit_threads = None
             if u is not None:
+                classes = inv
                 res, polish = _expand(res, inv, p), None if polish is None else _expand(polish, inv, p)
                 polished = polished.view(-1, p)[inv].reshape(e * p)
         iterations, evaluations = res.iterations, res.evaluations
@@ -337,8 +374,12 @@ class KernelRegressor(nn.Module):
             assert prev is not None and self._loocv is not None
             log_s = torch.where(same[:, None, None], prev.detach().to(dt), log_s)
             per_exp = torch.where(same, self._loocv.to(dt), per_exp)
+        old = self._centres if prev is not None and self._centres is not None and \
+            self._centres[0] == (id(prev), prev._version) and self._x is not None and self._x.shape == x.shape else None
         self._set_log_s(log_s)
         self._x, self._y, self._len = x, y, n
+        # predict's layouts: an unchanged experiment keeps its own, copies share one
+        self._centres_plan = ((id(self.log_inv_bandwidth), self.log_inv_bandwidth._version), old, same, classes)
         self._batched = bool(batched)
         per_exp = torch.where(n >= 2, per_exp, torch.full((), float("nan"), dtype=dt))
         self._loocv = per_exp.clone()
@@ -396,7 +437,9 @@ class KernelRegressor(nn.Module):
         assert self._x is not None and self._y is not None and self._len is not None
         key = (id(log_s), log_s._version)
         if self._centres is None or self._centres[0] != key:
-            self._centres = (key, *centred_layout(self._x, self._y, self._len, log_s))
+            plan, self._centres_plan = self._centres_plan, None
+            plan = plan[1:] if plan is not None and plan[0] == key else None  # only right after the fit that left it
+            self._centres = (key, *_carried_layout(self._x, self._y, self._len, log_s, plan))
         return self._centres[1], self._centres[2]
 
     def predict(self, obs: torch.Tensor) -> torch.Tensor:
@@ -575,7 +618,7 @@ class KernelRegressor(nn.Module):
                     or tuple(loocv.shape) != (tensors[0].shape[0],):
                 raise ValueError("KernelRegressor state_dict loocv_mse must be a float tensor [E] beside the fit")
         self.log_inv_bandwidth = None
-        self._x = self._y = self._len = self._centres = self._loocv = self._fitted = None
+        self._x = self._y = self._len = self._centres = self._centres_plan = self._loocv = self._fitted = None
         if tensors is not None:
             log_s, self._x, self._y, self._len = tensors
             self._set_log_s(log_s)
