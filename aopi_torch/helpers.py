@@ -34,6 +34,7 @@ import math
 from collections.abc import Iterator, Sequence
 from enum import IntEnum
 
+import numpy as np
 import torch
 
 __all__ = [
@@ -142,18 +143,19 @@ _M32 = 0xFFFFFFFF
 _GOLDEN = 0x9E3779B9
 
 
-def _mul32(x: torch.Tensor, c: int) -> torch.Tensor:
-    """``x · c mod 2^32`` for ``0 ≤ x < 2^32`` without int64 overflow (the constant split in 16-bit halves)."""
-    lo, hi = c & 0xFFFF, c >> 16
-    return (x * lo + (((x * hi) & 0xFFFF) << 16)) & _M32
-
-
 def _lowbias32(x: torch.Tensor) -> torch.Tensor:
-    x = x ^ (x >> 16)
-    x = _mul32(x, 0x7FEB352D)
-    x = x ^ (x >> 15)
-    x = _mul32(x, 0x846CA68B)
-    return x ^ (x >> 16)
+    """The lowbias32 integer hash of ``0 ≤ x < 2^34`` (int64 in, int64 out in ``[0, 2^32)``): numpy's uint32 arithmetic, which
+    wraps modulo 2^32 exactly (a fifth of the CPU of the same steps in int64 torch ops)."""
+    a = x.detach().numpy().astype(np.uint64)  # inputs up to 2^33 occur (a key's high half ^ (hash + 1))
+    a = (a ^ (a >> np.uint64(16))).astype(np.uint32)  # from here on only the value mod 2^32 matters
+    a *= _C1
+    a ^= a >> _S15
+    a *= _C2
+    a ^= a >> _S16
+    return torch.from_numpy(a.astype(np.int64))
+
+
+_S15, _S16, _C1, _C2 = np.uint32(15), np.uint32(16), np.uint32(0x7FEB352D), np.uint32(0x846CA68B)
 
 
 def _lowbias32_int(x: int) -> int:

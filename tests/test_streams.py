@@ -81,3 +81,27 @@ def test_counter_noise_is_standard_normal_and_row_independent():
     assert torch.equal(full[1], CounterNoise(keys[1:2]).normal(4, (1, 2, 4))[0])
     with pytest.raises(ValueError, match="must start with"):
         CounterNoise(keys).normal(0, (2, 4))
+
+
+def _lowbias32_reference(x: torch.Tensor) -> torch.Tensor:
+    """lowbias32 written out in int64 torch ops, each product split in 16-bit halves (no overflow)."""
+
+    def mul32(v: torch.Tensor, c: int) -> torch.Tensor:
+        return (v * (c & 0xFFFF) + (((v * (c >> 16)) & 0xFFFF) << 16)) & 0xFFFFFFFF
+
+    x = x ^ (x >> 16)
+    x = mul32(x, 0x7FEB352D)
+    x = x ^ (x >> 15)
+    x = mul32(x, 0x846CA68B)
+    return x ^ (x >> 16)
+
+
+def test_the_stream_hash_is_lowbias32_on_every_input_it_is_given():
+    from aopi_torch.helpers import _lowbias32
+
+    g = torch.Generator().manual_seed(5)
+    # a derived key's high half is hashed after an XOR with (hash + 1), which can reach 2^32: inputs to 2^34
+    x = torch.cat([torch.randint(0, 2**34, (50_000,), generator=g),
+                   torch.tensor([0, 1, 2**16, 2**32 - 1, 2**32, 2**32 + 2**16, 2**33, 2**34 - 1])])
+    assert torch.equal(_lowbias32(x), _lowbias32_reference(x))
+    assert _lowbias32(x).dtype == torch.int64 and int(_lowbias32(x).max()) < 2**32
