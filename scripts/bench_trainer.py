@@ -12,7 +12,11 @@ and the baseline's (in alternating order; ``--baseline``: a commit, unpacked wit
   (``Trainer.evaluate``), ``practice rollouts`` (``Trainer._rollout`` outside an evaluation, and DAgger's
   ``Trainer._interactive_round``), ``demonstrations`` (``Trainer._demonstrate``) and ``rest`` (advice,
   corrections, datasets, the summary);
-- the evaluations: calls of ``Trainer.evaluate``, and the executions (experiment × test goal) they rolled out.
+- the evaluations: calls of ``Trainer.evaluate``, and the executions (experiment × test goal) they rolled out;
+- this tree's exact-pruning arithmetic floor (unless ``--no-floor``): a second run of the same batch with the
+  kernels counting their pairs (the torch execution loop, whose predictions the counters see; the engine gives
+  the same bits), the pairs whose weight is not exactly zero, each at the CPU per visited pair the timed run's
+  LOO pass took, and the run's CPU as a multiple of that floor.
 
 The protocol is shortened so a run takes minutes (``--runs``: FB's practice runs, the other variants' scaled as
 60 / 59 / 51 and FB-H's demonstration rounds as 23 of 60; ``--test-goals``; ``--eval-every``).
@@ -31,6 +35,7 @@ import os
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import argparse
+import contextlib
 import functools
 import json
 import subprocess
@@ -140,13 +145,33 @@ def child(args: argparse.Namespace) -> None:
         setattr(obj, attr, timer.wrap(name, getattr(obj, attr)))
     from aopi_torch.trainer import Trainer
 
+    kernel = {"loo_s": 0.0}
+    fit_mod = importlib.import_module("aopi_torch.regressors.kernel.fit")
+    if hasattr(fit_mod, "_active_sums"):  # the LOO pass's CPU (each call's whole batch goes to the backend)
+        inner = fit_mod._active_sums
+
+        def timed_sums(*a: Any, **kw: Any) -> Any:
+            t = time.process_time()
+            try:
+                return inner(*a, **kw)
+            finally:
+                kernel["loo_s"] += time.process_time() - t
+
+        fit_mod._active_sums = timed_sums
     cfg = TrainConfig(**json.loads(args.config))
-    t0 = time.process_time()
-    with timer.phase("rest"):
-        result = Trainer(cfg, path_figures=False).run()
-    cpu = time.process_time() - t0
+    counted: dict[str, Any] = {}
+    with contextlib.ExitStack() as stack:
+        if args.count:  # the kernels count their pairs (a second pass: this run's CPU is not the measurement)
+            from aopi_torch.regressors.kernel.backends import counters
+
+            counted = stack.enter_context(counters.count_pairs())
+        t0 = time.process_time()
+        with timer.phase("rest"):
+            result = Trainer(cfg, path_figures=False).run()
+        cpu = time.process_time() - t0
+    pairs = {k: {"visited": c.visited, "needed": c.needed, "queries": c.queries} for k, c in counted.items()}
     print(json.dumps({"cpu_s": cpu, "phases": dict(timer.seconds), "evaluations": timer.calls["evaluations"],
-                      "eval_executions": timer.eval_executions,
+                      "eval_executions": timer.eval_executions, "loo_kernel_s": kernel["loo_s"], "pairs": pairs,
                       "final_success": [float(x) for x in result.final["success_rate"]]}))
 
 
@@ -161,13 +186,29 @@ def config_for(n: int, args: argparse.Namespace) -> dict[str, Any]:
             "num_test_goals": args.test_goals, "eval_every": args.eval_every}
 
 
-def measure(tree: str, cfg: dict[str, Any], args: argparse.Namespace) -> dict[str, Any]:
+def measure(tree: str, cfg: dict[str, Any], args: argparse.Namespace, *, count: bool = False) -> dict[str, Any]:
     cmd = [sys.executable, __file__, "--child", "--tree", tree, "--config", json.dumps(cfg), "--core", str(args.core)]
     env = {**os.environ, "PYTHONPATH": tree}
+    if count:  # the torch loop: its predictions go through the backend's counters (the engine's give the same bits)
+        cmd.append("--count")
+        env["AOPI_TORCH_ENGINE"] = "0"
     res = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=tempfile.gettempdir())
     if res.returncode != 0:
         raise SystemExit(f"bench_trainer: the run in {tree} failed:\n{res.stderr[-3000:]}")
     return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def floor(timed: dict[str, Any], counted: dict[str, Any]) -> dict[str, float]:
+    """The run's exact-pruning arithmetic floor: the pairs whose weight is not zero (both kinds, counted in the
+    torch-loop run, the same computation), each at the CPU per visited pair the timed run's LOO pass took."""
+    p = counted["pairs"]
+    if not p or not p["loo"]["visited"] or not timed.get("loo_kernel_s"):
+        raise SystemExit("bench_trainer: the counting run counted no LOO pairs (a tree without counters?)")
+    per_pair = timed["loo_kernel_s"] / p["loo"]["visited"]
+    needed = p["loo"]["needed"] + p["predict"]["needed"]
+    over = lambda k: p[k]["visited"] / p[k]["needed"] if p[k]["needed"] else float("nan")  # noqa: E731
+    return {"floor_s": needed * per_pair, "ns_per_pair": per_pair * 1e9, "loo_over": over("loo"),
+            "predict_over": over("predict")}
 
 
 def baseline_tree(args: argparse.Namespace, tmp: str) -> str:
@@ -192,7 +233,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--baseline-tree", default=None, help="a checkout to compare with instead of --baseline")
     ap.add_argument("--no-baseline", action="store_true", help="this tree only")
     ap.add_argument("--core", type=int, default=0, help="the one CPU core to run on (-1: do not pin)")
+    ap.add_argument("--no-floor", action="store_true", help="skip the counting run of the exact-pruning floor")
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--count", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--tree", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--config", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -215,6 +258,8 @@ def main(argv: list[str] | None = None) -> None:
             else:
                 ours = measure(str(ROOT), cfg, args)
                 theirs = None if base is None else measure(base, cfg, args)
+            if not args.no_floor:
+                ours["floor"] = floor(ours, measure(str(ROOT), cfg, args, count=True))
             rows.append((n, cfg, ours, theirs))
             what = f"{len(cfg['variants'])} variant(s) × {len(cfg['seeds'])} seed(s)"
             line = f"{n:>3} experiments ({what}): {ours['cpu_s']:.1f} s, {ours['cpu_s'] / n:.2f} s per experiment"
@@ -224,6 +269,12 @@ def main(argv: list[str] | None = None) -> None:
                 if ours["final_success"] != theirs["final_success"]:
                     line += "  (final success rates DIFFER from the baseline's)"
             print(line, flush=True)
+            if "floor" in ours:
+                f = ours["floor"]
+                print(f"    exact-pruning floor: {f['floor_s']:.1f} CPU s (every needed pair at the LOO pass's "
+                      f"{f['ns_per_pair']:.1f} ns per visited pair); the run is {ours['cpu_s'] / f['floor_s']:.1f}x its "
+                      f"floor; visited / needed pairs: LOO {f['loo_over']:.2f}, prediction {f['predict_over']:.2f}; "
+                      f"LOO pass {ours['loo_kernel_s']:.1f} s", flush=True)
     print()
     head = f"{'phase (CPU s)':<22}" + "".join(f"{f'{n} exp':>10}" + ("" if t is None else f"{'base':>9}{'ratio':>7}")
                                               for n, _, _, t in rows)
