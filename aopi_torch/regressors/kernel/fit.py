@@ -20,7 +20,7 @@ import torch
 
 from .._inputs import masked_mean_std
 from . import backends
-from .index import spatial_layout
+from .index import PermCache, gathered_layout
 from .layout import layout_key
 from .newton import MinimizeResult, minimize_newton
 
@@ -113,6 +113,7 @@ def minimise(
     frozen: torch.Tensor | None = None,
     polish_pairs: int = _POLISH_PAIRS,
     source: torch.Tensor | None = None,
+    perms: PermCache | None = None,
 ) -> tuple[MinimizeResult, MinimizeResult | None, int, torch.Tensor]:
     """Minimise the LOO error over ``log s`` from ``theta0 [E, P, 3]`` within ``[lo, hi]``.
 
@@ -125,7 +126,8 @@ def minimise(
     decrement is below ``_WARM_DECREMENT`` of its loss. ``frozen [E]``: experiments not to fit (they come
     back at ``theta0``, unevaluated). ``polish_pairs``: the largest full LOO (kernel pairs) that is polished.
     ``source [E]``: experiments with one source hold the same rows (``x``, ``yc``, ``n``), so they share
-    their layouts (default: every experiment its own).
+    their layouts (default: every experiment its own); ``perms``: the k-d orders by (source, key), kept across
+    calls on the same rows (default: a new one).
     A ``prefit`` (cold) fit of at most ``_RESTART_PAIRS`` pairs then restarts from a fixed grid around its
     optimum (:func:`_restart`). Returns
     the first phase's result, the polish's (or None), the subsample fit's evaluations and
@@ -145,11 +147,12 @@ def minimise(
     threads = settings.threads
 
     src = torch.arange(e) if source is None else source
+    orders = PermCache() if perms is None else perms
 
     def make_objective(kdt: torch.dtype) -> Any:
         xs, ys = data[kdt]
         # each experiment's layout, rebuilt only for the experiments whose key moved (one k-d order per
-        # distinct (source, key): problems of one source hold the same rows)
+        # distinct (source, key), shared by both dtypes' objectives and the restarts: one source, the same rows)
         key = torch.full((e,), -1, dtype=torch.int64)
         cache: dict[str, torch.Tensor] = {}
 
@@ -157,18 +160,14 @@ def minimise(
             stale = want & (dims != key)
             if bool(stale.any()):
                 idx = stale.nonzero().squeeze(1)
-                pairs = torch.stack([src[idx], dims[idx]], 1)
-                uniq, inv = torch.unique(pairs, dim=0, return_inverse=True)
-                first = torch.full((uniq.shape[0],), idx.numel(), dtype=torch.int64).scatter_reduce(
-                    0, inv, torch.arange(idx.numel()), "amin")
-                rep = idx[first]
-                lay = spatial_layout(xs[rep], ys[rep], n[rep], dims[rep], kdt)
-                sq_new = torch.where(qidx[idx] >= 0, lay.rank[inv].gather(1, qidx[idx].clamp_min(0)), -1)
+                lay = gathered_layout(xs[idx], ys[idx], orders.perms(x[idx], n[idx], src[idx], dims[idx]), dims[idx],
+                                      kdt)
+                sq_new = torch.where(qidx[idx] >= 0, lay.rank.gather(1, qidx[idx].clamp_min(0)), -1)
                 if not cache:
                     cache["xt"] = torch.zeros((e, *lay.xt.shape[1:]), dtype=kdt)
                     cache["yt"] = torch.zeros((e, *lay.yt.shape[1:]), dtype=kdt)
                     cache["sq"] = torch.full_like(qidx, -1)
-                cache["xt"][idx], cache["yt"][idx], cache["sq"][idx] = lay.xt[inv], lay.yt[inv], sq_new
+                cache["xt"][idx], cache["yt"][idx], cache["sq"][idx] = lay.xt, lay.yt, sq_new
                 key[idx] = dims[idx]
             return cache["xt"], cache["yt"], torch.where(row_ok, cache["sq"], -1)
 
@@ -215,7 +214,7 @@ def minimise(
     if bool(restart_e.any()):
         best = res.x if fine is None else torch.where(polish[:, None], fine.x, res.x)
         res, fine, evals = _restart(x, yc, n, var, qidx, best.view(e, p, 3), lo, hi, restart_e, res, fine, polish,
-                                    settings=settings, kern=kern, y_exact=y_exact, source=src)
+                                    settings=settings, kern=kern, y_exact=y_exact, source=src, perms=orders)
         polish = polish | restart_e.repeat_interleave(p)
     return res, fine, prefit_evals, polish
 
@@ -238,6 +237,7 @@ def _restart(
     kern: backends.Backend,
     y_exact: torch.Tensor | None,
     source: torch.Tensor,
+    perms: PermCache,
 ) -> tuple[MinimizeResult, MinimizeResult, int]:
     """Deterministic multi-start for experiments ``which [E]``: Newton (then a float64 polish) from
     ``centre [E, P, 3]`` and from ``centre ± step`` along each input for each step of ``_RESTART_STEPS`` (13
@@ -260,7 +260,7 @@ def _restart(
     r2, f2, _, pol2 = minimise(
         pick(x), pick(yc), pick(n), pick(var), pick(qidx), starts, pick(lo), pick(hi),
         settings=settings, kern=kern, sampled=torch.zeros(rep.numel(), dtype=torch.bool), y_exact=y_ex,
-        early_stop=False, polish_pairs=_RESTART_PAIRS, source=source[rep],
+        early_stop=False, polish_pairs=_RESTART_PAIRS, source=source[rep], perms=perms,
     )
     assert f2 is not None and bool(pol2.all())
     fx = f2.x.view(grid, k, p, 3)

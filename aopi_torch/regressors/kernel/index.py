@@ -8,7 +8,7 @@ import torch
 from .backends import native
 from .layout import Layout, key_scale
 
-__all__ = ["kd_order", "spatial_layout"]
+__all__ = ["PermCache", "kd_order", "spatial_layout"]
 
 
 def _c(t: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
@@ -47,9 +47,40 @@ def spatial_layout(
     is computed from comparisons and exactly rounded float64 arithmetic only, so it is the same on every
     machine, and both compiled backends sum over the same blocks.
     """
+    return gathered_layout(x, y, kd_order(x, lengths, key_scale(key)), key, dtype)
+
+
+def gathered_layout(x: torch.Tensor, y: torch.Tensor, perm: torch.Tensor, key: torch.Tensor,
+                    dtype: torch.dtype = torch.float32) -> Layout:
+    """The :class:`Layout` of rows ``x [E, N, 3]``, ``y [E, N, 2]`` in the order ``perm [E, N]`` (a :func:`kd_order`)."""
     e, n, _ = x.shape
-    perm = kd_order(x, lengths, key_scale(key))
     xs = x.gather(1, perm[..., None].expand_as(x))
     ys = y.gather(1, perm[..., None].expand_as(y))
     rank = torch.empty_like(perm).scatter_(1, perm, torch.arange(n).expand(e, n).contiguous())
     return Layout(key, _c(xs.transpose(1, 2), dtype), _c(ys.transpose(1, 2), dtype), rank)
+
+
+class PermCache:
+    """k-d orders (:func:`kd_order`) kept per (source, layout key): problems of one source hold the same rows, so
+    an order computed once serves every problem, dtype and later layout of that source at that key.
+
+    ``perms(x, lengths, source [E], key [E])`` -> ``[E, N]``, computing only the (source, key) pairs not seen."""
+
+    def __init__(self) -> None:
+        self._perm: dict[tuple[int, int], torch.Tensor] = {}
+
+    def get(self, source: int, key: int) -> torch.Tensor | None:
+        return self._perm.get((source, key))
+
+    def perms(self, x: torch.Tensor, lengths: torch.Tensor, source: torch.Tensor, key: torch.Tensor) -> torch.Tensor:
+        e, n = x.shape[:2]
+        pairs = list(zip(source.tolist(), key.tolist()))
+        missing = {pr: i for i, pr in enumerate(pairs) if pr not in self._perm}
+        if missing:
+            idx = torch.tensor(list(missing.values()), dtype=torch.int64)
+            new = kd_order(x[idx], lengths[idx], key_scale(key[idx]))
+            for j, pr in enumerate(missing):
+                self._perm[pr] = new[j]
+        if e == 0:
+            return torch.empty(0, n, dtype=torch.int64)
+        return torch.stack([self._perm[pr] for pr in pairs])

@@ -45,6 +45,7 @@ from .fit import FitSettings, minimise, query_rows
 from .layout import Layout, layout_key
 from .loo import loo_mse, loo_terms
 from .newton import MinimizeResult
+from .index import PermCache
 from .weights import centred_layout, kernel_weights
 
 __all__ = ["KernelPolicy", "KernelRegressor", "kernel_weights", "loo_terms"]  # the kernel and the objective, re-exported
@@ -90,18 +91,19 @@ def _distinct_experiments(
 
 def _carried_layout(
     x: torch.Tensor, y: torch.Tensor, n: torch.Tensor, log_s: torch.Tensor,
-    plan: tuple[Any, torch.Tensor, torch.Tensor | None] | None,
+    plan: tuple[Any, ...] | None,
 ) -> tuple[torch.Tensor, Layout]:
     """:func:`~.weights.centred_layout` of every experiment, built only for the experiments that need it: ``plan``
     (from the last fit) = (the layouts of the fit before, ``(key, ymean, layout)`` or None; ``unchanged [E]``:
     experiments whose rows and Σ⁻¹ that fit kept, so their layouts carry over; ``classes [E]`` or None: copies
-    of one experiment share its layout). The same tensors :func:`centred_layout` gives for the whole batch."""
+    of one experiment share its layout; the fit's k-d orders, a :class:`~.index.PermCache` or None, and each
+    experiment's token in it). The same tensors :func:`centred_layout` gives for the whole batch."""
     e = x.shape[0]
     if plan is None:
         return centred_layout(x, y, n, log_s)
-    old, unchanged, classes = plan
+    old, unchanged, classes, orders, tokens = plan
     if old is None and classes is None:
-        return centred_layout(x, y, n, log_s)
+        return centred_layout(x, y, n, log_s, orders=orders, source=tokens)
     todo = torch.ones(e, dtype=torch.bool) if old is None else ~unchanged | (old[2].key != layout_key(log_s.detach().exp()))
     cls = torch.arange(e) if classes is None else classes
     idx = todo.nonzero().squeeze(1)
@@ -112,7 +114,8 @@ def _carried_layout(
         first = torch.full((uniq.numel(),), idx.numel(), dtype=torch.int64).scatter_reduce(
             0, pos, torch.arange(idx.numel()), "amin")
         rep = idx[first]
-        ym, new = centred_layout(x[rep], y[rep], n[rep], log_s[rep])
+        ym, new = centred_layout(x[rep], y[rep], n[rep], log_s[rep], orders=orders,
+                                 source=None if tokens is None else tokens[rep])
         if old is None:
             return ym[pos], Layout(*(t[pos] for t in new))
         ymean[idx] = ym[pos]
@@ -198,7 +201,7 @@ class KernelRegressor(nn.Module):
         self._batched = False
         self._centres: tuple[Any, torch.Tensor, Layout] | None = None  # (key, ymean, layout) for predict
         # what the last fit left for predict's next layouts: (the layouts before it, unchanged [E], copy classes [E])
-        self._centres_plan: tuple[Any, Any, torch.Tensor, torch.Tensor | None] | None = None
+        self._centres_plan: tuple[Any, ...] | None = None
         self._fit_threads: int | None = None  # the caller's torch thread count, kept for the kernel
         # what the last fit saw and found: [E] LOO error, log Σ⁻¹ and the config (an experiment whose data,
         # Σ⁻¹ and config are unchanged since is not re-fitted)
@@ -335,6 +338,7 @@ class KernelRegressor(nn.Module):
         self._fit_threads = torch.get_num_threads()
         settings = FitSettings(p, self.max_iter, self.tol, self._threads())
         classes: torch.Tensor | None = None  # each experiment's class of copies, where some are copies
+        orders, tokens = None, None
         if bool(same.all()):
             res = MinimizeResult(theta0.reshape(e * p, 3).double(), torch.zeros(e * p, dtype=torch.float64),
                                  torch.ones(e * p, dtype=torch.bool), 0, 0)
@@ -344,6 +348,8 @@ class KernelRegressor(nn.Module):
             # function of its own data): each is fitted once, its copies take the result
             uniq, inv = _distinct_experiments(x, y, n, theta0, same)
             u = uniq if uniq.numel() < e else None
+            orders = PermCache()  # the fit's k-d orders, by (position among the distinct experiments, key)
+            tokens = inv if u is not None else torch.arange(e)
             sub = (lambda t: t[u]) if u is not None else (lambda t: t)  # noqa: E731
             try:
                 compiled = kern.name != "torch"
@@ -351,6 +357,7 @@ class KernelRegressor(nn.Module):
                     res, polish, prefit_evals, polished = minimise(
                         sub(x), sub(yc), sub(n), sub(var), sub(qidx), sub(theta0), sub(lo), sub(hi), settings=settings,
                         kern=kern, sampled=sub(sampled), prefit=cold, y_exact=sub(y), frozen=sub(same),
+                        perms=orders,
                     )
             finally:
                 self._fit_threads = None
@@ -379,7 +386,8 @@ class KernelRegressor(nn.Module):
         self._set_log_s(log_s)
         self._x, self._y, self._len = x, y, n
         # predict's layouts: an unchanged experiment keeps its own, copies share one
-        self._centres_plan = ((id(self.log_inv_bandwidth), self.log_inv_bandwidth._version), old, same, classes)
+        self._centres_plan = ((id(self.log_inv_bandwidth), self.log_inv_bandwidth._version), old, same, classes,
+                              orders, tokens)
         self._batched = bool(batched)
         per_exp = torch.where(n >= 2, per_exp, torch.full((), float("nan"), dtype=dt))
         self._loocv = per_exp.clone()

@@ -12,7 +12,7 @@ import torch
 
 from .._inputs import masked_mean_std
 from .backends.dense import softmax_flushed
-from .index import spatial_layout
+from .index import PermCache, gathered_layout, spatial_layout
 from .layout import Layout, layout_key
 
 __all__ = ["centred_layout", "kernel_weights"]
@@ -42,12 +42,16 @@ def kernel_weights(
     return softmax_flushed(logits)
 
 
-def centred_layout(x: torch.Tensor, y: torch.Tensor, lengths: torch.Tensor,
-                   log_s: torch.Tensor) -> tuple[torch.Tensor, Layout]:
+def centred_layout(x: torch.Tensor, y: torch.Tensor, lengths: torch.Tensor, log_s: torch.Tensor, *,
+                   orders: PermCache | None = None, source: torch.Tensor | None = None) -> tuple[torch.Tensor, Layout]:
     """``ymean [E, 1, 2]`` and the kernel sums' layout of ``x [E, N, 3]``, ``y [E, N, 2]`` (valid rows first,
     ``lengths [E]``) at ``log_s [E, P, 3]``: outputs centred on their mean, rows in the k-d order of the block
-    pruning (:func:`~.layout.spatial_layout`)."""
+    pruning (:func:`~.layout.spatial_layout`); ``orders`` / ``source [E]``: k-d orders already computed for
+    these rows (a fit's), looked up by (source, key)."""
     valid = torch.arange(x.shape[1])[None, :] < lengths[:, None]
     ymean, _ = masked_mean_std(y, valid)
     yc = torch.where(valid[..., None], y - ymean, torch.zeros((), dtype=y.dtype))
-    return ymean, spatial_layout(x, yc, lengths, layout_key(log_s.detach().exp()), x.dtype)
+    key = layout_key(log_s.detach().exp())
+    if orders is None or source is None:
+        return ymean, spatial_layout(x, yc, lengths, key, x.dtype)
+    return ymean, gathered_layout(x, yc, orders.perms(x, lengths, source, key), key, x.dtype)
