@@ -283,6 +283,8 @@ class KernelRegressor(nn.Module):
 
         An experiment whose valid rows, Σ⁻¹ and config are bit for bit those of the previous fit is not
         fitted again: it keeps exactly its Σ⁻¹ and reports the same LOO error (``extra["refitted"] [E]``).
+        Experiments of one batch that hold bit for bit the same rows and start (the variants of a seed after
+        their shared demonstrations) are fitted once and all take that result: the same bits as fitting each.
 
         A batched, box-bounded Newton method (second order: the exact Hessian of the LOO error in
         ``log s``), the same on every backend; see the module doc.
