@@ -83,6 +83,9 @@ __all__ = ["RoundInfo", "TrainResult", "Trainer"]
 _EFF = EFFORT_INDEX  # column of each effort counter
 #: the most demonstrations (seeds × runs × goals) given in one call ahead of their runs
 DEMO_ROWS_AHEAD = 1024
+#: the most executions (experiments × test goals) an evaluation rolls out in one call (its records: ~2.4 kB per
+#: execution and step, ~10 MB an experiment of 100 goals)
+_EVAL_EXECUTIONS = 4000
 
 
 class Trainer:
@@ -357,11 +360,17 @@ class Trainer:
         for e, key in enumerate(wanted):
             if key not in cache and key not in fresh:
                 fresh[key] = e
-        if fresh:
-            sub = torch.tensor(list(fresh.values()), dtype=torch.int64)
+        todo = list(fresh.items())
+        # in slices of at most _EVAL_EXECUTIONS executions, so an evaluation's records stay a bounded size
+        # whatever the batch (each execution is computed on its own: the same errors in any slicing)
+        per = max(1, _EVAL_EXECUTIONS // max(1, goals.shape[1]))
+        for lo in range(0, len(todo), per):
+            part = todo[lo : lo + per]
+            sub = torch.tensor([e for _, e in part], dtype=torch.int64)
             ro = self._rollout(env, goals[sub], experiments=sub, noise_keys=keys[sub])
             err = final_errors(final_pose(ro), goals[sub])
-            for i, key in enumerate(fresh):
+            del ro
+            for i, (key, _) in enumerate(part):
                 cache[key] = (err.pos_error_m[i].clone(), err.heading_error_rad[i].clone(), err.success[i].clone())
         rows = [cache[key] for key in wanted]
         return FinalErrors(*(torch.stack([r[j] for r in rows]) for j in range(3)))

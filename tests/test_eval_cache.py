@@ -106,3 +106,18 @@ def test_a_callback_that_reads_the_rollout_gets_every_experiment_rolled_out() ->
     cfg = _config(seeds=[0], variants=["base", "fb"], practice_runs={"fb": 1})
     Trainer(cfg, path_figures=False).run(callbacks=[reader])
     assert reader.rollouts and all(ro is not None and ro.batch_size[0] == 2 for ro in reader.rollouts)
+
+
+def test_an_evaluation_rolled_out_in_slices_gives_the_scores_of_one_call(monkeypatch: pytest.MonkeyPatch) -> None:
+    import aopi_torch.trainer as trainer_mod
+
+    trainer = Trainer(_config(seeds=[0, 1, 2]), path_figures=False)
+    trainer.demonstration_phase()
+    whole = _evaluate(trainer, reuse=True)
+    trainer._scored.clear()
+    # slices of one experiment's test goals: twelve experiments, with copies, rolled out one at a time
+    monkeypatch.setattr(trainer_mod, "_EVAL_EXECUTIONS", 4)
+    rows = _count_rollout_rows(trainer)
+    sliced = _evaluate(trainer, reuse=True)
+    assert len(rows) > 1 and max(rows) == 1, rows
+    assert _same(whole, sliced)
