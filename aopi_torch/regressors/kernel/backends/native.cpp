@@ -67,15 +67,6 @@ static inline T lane_sum(const T* a) {
   return (c[0] + c[1]) + (c[2] + c[3]);
 }
 
-// body(j, lane) for j in [0, nb), lane = j % L, in increasing j within each lane
-template <class F>
-static inline void for_lanes(int64_t nb, F&& body) {
-  int64_t j = 0;
-  for (; j + L <= nb; j += L)
-    for (int l = 0; l < L; ++l) body(j + l, l);
-  for (int l = 0; j + l < nb; ++l) body(j + l, l);
-}
-
 // exp(x) for x in [CUT, 0] (Cephes expf polynomial; ~1 ulp); branch-free, no FMA.
 static inline float exp_neg(float x) {
   float t = x * 1.44269504088896341f;
@@ -241,70 +232,116 @@ static inline bool reaches(float ub, T m) {
 constexpr int PA[6] = {0, 0, 0, 1, 1, 2};  // input pairs (a, b), a <= b, of the 3x3 Hessian
 constexpr int PB[6] = {0, 1, 2, 1, 2, 2};
 
-// out[d] += Σ_j v_j D_dj; with hess also out[3 + k] += Σ_j (v_j D_{PA[k]}) D_{PB[k]} (lanes, one pass)
-template <class T>
-static inline void moments(const T* __restrict__ v, const T* __restrict__ Da, const T* __restrict__ Db,
-                           const T* __restrict__ Dc, int64_t nb, bool hess, T* __restrict__ out) {
-  alignas(64) T m0[L] = {}, m1[L] = {}, m2[L] = {};
-  if (!hess) {
-    for_lanes(nb, [&](int64_t j, int l) { m0[l] += v[j] * Da[j], m1[l] += v[j] * Db[j], m2[l] += v[j] * Dc[j]; });
-    out[0] += lane_sum(m0), out[1] += lane_sum(m1), out[2] += lane_sum(m2);
-    return;
-  }
-  alignas(64) T h0[L] = {}, h1[L] = {}, h2[L] = {}, h3[L] = {}, h4[L] = {}, h5[L] = {};
-  for_lanes(nb, [&](int64_t j, int l) {
-    const T a = v[j] * Da[j], b = v[j] * Db[j], c = v[j] * Dc[j];
-    m0[l] += a, m1[l] += b, m2[l] += c;
-    h0[l] += a * Da[j], h1[l] += a * Db[j], h2[l] += a * Dc[j];
-    h3[l] += b * Db[j], h4[l] += b * Dc[j], h5[l] += c * Dc[j];
-  });
-  out[0] += lane_sum(m0), out[1] += lane_sum(m1), out[2] += lane_sum(m2);
-  out[3] += lane_sum(h0), out[4] += lane_sum(h1), out[5] += lane_sum(h2);
-  out[6] += lane_sum(h3), out[7] += lane_sum(h4), out[8] += lane_sum(h5);
+static_assert(NB == 2 * L, "the fused block passes give lane l the centres l and l + L of a block");
+static_assert(L == 16, "lane_sums unrolls lane_sum's four rounds");
+
+// t[k] = lane_sum(a + k L) for k < K, all K trees at once: lane_sum is four rounds of adjacent-pair sums and
+// no pair straddles two sums, so each round is one flat pass over all of them (the same additions)
+template <class T, int K>
+static inline void lane_sums(const T* __restrict__ a, T* __restrict__ t) {
+  alignas(64) T b[K * 8], c[K * 4], d[K * 2];
+  for (int i = 0; i < K * 8; ++i) b[i] = a[2 * i] + a[2 * i + 1];
+  for (int i = 0; i < K * 4; ++i) c[i] = b[2 * i] + b[2 * i + 1];
+  for (int i = 0; i < K * 2; ++i) d[i] = c[2 * i] + c[2 * i + 1];
+  for (int k = 0; k < K; ++k) t[k] = d[2 * k] + d[2 * k + 1];
 }
 
-// out[k] += Σ_j v_j Δ_kj (Δ_k = q_k - x_kj), out[3 + k] += Σ_j (v_j Δ_kj) Δ_kj (lanes, one pass)
-template <class T>
-static inline void delta_moments(const T* __restrict__ v, const T* __restrict__ x0, const T* __restrict__ x1,
-                                 const T* __restrict__ x2, T q0, T q1, T q2, int64_t nb, T* __restrict__ out) {
-  alignas(64) T a0[L] = {}, a1[L] = {}, a2[L] = {}, c0[L] = {}, c1[L] = {}, c2[L] = {};
-  for_lanes(nb, [&](int64_t j, int l) {
+// logits of one query against a block of NB centres (x padded past nb) into lb, with NEG for j >= nb and
+// j == js (the masked self row), and D_d into D when given; the block maximum (NEG when all are masked)
+template <class T, bool WITH_D>
+static inline T masked_logits(const T* __restrict__ x0, const T* __restrict__ x1, const T* __restrict__ x2,
+                              int64_t nb, int64_t js, T q0, T q1, T q2, T s0, T s1, T s2, T* __restrict__ lb,
+                              T* __restrict__ Da, T* __restrict__ Db, T* __restrict__ Dc) {
+  T bm = static_cast<T>(NEG);
+#pragma omp simd reduction(max : bm)
+  for (int64_t j = 0; j < NB; ++j) {
     const T d0 = q0 - x0[j], d1 = q1 - x1[j], d2 = q2 - x2[j];
-    const T u0 = v[j] * d0, u1 = v[j] * d1, u2 = v[j] * d2;
-    a0[l] += u0, a1[l] += u1, a2[l] += u2;
-    c0[l] += u0 * d0, c1[l] += u1 * d1, c2[l] += u2 * d2;
-  });
-  out[0] += lane_sum(a0), out[1] += lane_sum(a1), out[2] += lane_sum(a2);
-  out[3] += lane_sum(c0), out[4] += lane_sum(c1), out[5] += lane_sum(c2);
-}
-
-// the weights of one visited block into w (from logits lb and running maximum mm); returns Σ w
-template <class T>
-static inline T block_weights(const T* __restrict__ lb, int64_t nb, T mm, T* __restrict__ w) {
-  alignas(64) T z[L] = {};
-  for_lanes(nb, [&](int64_t j, int l) {
-    const T v = weight<T>(lb[j] - mm);
-    w[j] = v;
-    z[l] += v;
-  });
-  return lane_sum(z);
-}
-
-// Σ_j w_j (y_j - shift) into out[0], and those products into wy (when given)
-template <class T>
-static inline T weighted_sum(const T* __restrict__ w, const T* __restrict__ y, T shift, int64_t nb,
-                             T* __restrict__ wy) {
-  alignas(64) T z[L] = {};
-  if (wy != nullptr) {
-    for_lanes(nb, [&](int64_t j, int l) {
-      const T v = w[j] * (y[j] - shift);
-      wy[j] = v;
-      z[l] += v;
-    });
-  } else {
-    for_lanes(nb, [&](int64_t j, int l) { z[l] += w[j] * y[j]; });
+    const T e0 = d0 * d0, e1 = d1 * d1, e2 = d2 * d2;
+    if (WITH_D) Da[j] = e0, Db[j] = e1, Dc[j] = e2;
+    const T l = j < nb && j != js ? -(s0 * e0 + s1 * e1 + s2 * e2) : static_cast<T>(NEG);
+    lb[j] = l;
+    bm = bm > l ? bm : l;
   }
-  return lane_sum(z);
+  return bm;
+}
+
+// One visited block of the leave-one-out pass in one pass over its centres: the weights w_j from logits lb and
+// running maximum mm and, per u in (w, w (y_a - sa), w (y_b - sb)) (the first NU), the sums of u, u D_d and,
+// with H, (u D_a) D_b (pairs PA/PB) join A[10 c + ...]: the terms and lanes of a weight sum, a weighted sum and
+// moments each (lane l adds centre l, then l + L); padded centres (lb = NEG) add exact zeros.
+template <class T, int NU, bool H>
+static inline void loo_block(const T* __restrict__ lb, const T* __restrict__ Da, const T* __restrict__ Db,
+                             const T* __restrict__ Dc, const T* __restrict__ ya, const T* __restrict__ yb, T sa,
+                             T sb, T mm, T* __restrict__ A) {
+  constexpr int KU = H ? 10 : 4, K = NU * KU;
+  alignas(64) T part[K * L];
+  for (int l = 0; l < L; ++l) {
+    const int j = l, jj = l + L;
+    auto put = [&](int k, T v, T vv) { part[k * L + l] = (T(0) + v) + vv; };
+    auto terms = [&](int base, T u, T uu) {
+      const T a = u * Da[j], b = u * Db[j], c = u * Dc[j];
+      const T aa = uu * Da[jj], bb = uu * Db[jj], cc = uu * Dc[jj];
+      put(base, u, uu), put(base + 1, a, aa), put(base + 2, b, bb), put(base + 3, c, cc);
+      if (H) {
+        put(base + 4, a * Da[j], aa * Da[jj]), put(base + 5, a * Db[j], aa * Db[jj]);
+        put(base + 6, a * Dc[j], aa * Dc[jj]), put(base + 7, b * Db[j], bb * Db[jj]);
+        put(base + 8, b * Dc[j], bb * Dc[jj]), put(base + 9, c * Dc[j], cc * Dc[jj]);
+      }
+    };
+    const T w = weight<T>(lb[j] - mm), ww = weight<T>(lb[jj] - mm);
+    terms(0, w, ww);
+    if (NU > 1) terms(KU, w * (ya[j] - sa), ww * (ya[jj] - sa));
+    if (NU > 2) terms(2 * KU, w * (yb[j] - sb), ww * (yb[jj] - sb));
+  }
+  alignas(64) T t[K];
+  lane_sums<T, K>(part, t);
+  for (int c = 0; c < NU; ++c)
+    for (int k = 0; k < KU; ++k) A[10 * c + k] += t[c * KU + k];
+}
+
+// One visited block of the prediction pass, likewise: per u in (w, w y_a, w y_b) (the first NU; w (y - 0) with
+// JAC), the sums of u and, with JAC, u Δ_d and (u Δ_d) Δ_d (Δ_d = q_d - x_jd) join A[7 c + ...]
+template <class T, int NU, bool JAC>
+static inline void predict_block(const T* __restrict__ lb, const T* __restrict__ x0, const T* __restrict__ x1,
+                                 const T* __restrict__ x2, T q0, T q1, T q2, const T* __restrict__ ya,
+                                 const T* __restrict__ yb, T mm, T* __restrict__ A) {
+  constexpr int KU = JAC ? 7 : 1, K = NU * KU;
+  alignas(64) T part[K * L];
+  for (int l = 0; l < L; ++l) {
+    const int j = l, jj = l + L;
+    auto put = [&](int k, T v, T vv) { part[k * L + l] = (T(0) + v) + vv; };
+    const T d0 = q0 - x0[j], d1 = q1 - x1[j], d2 = q2 - x2[j];
+    const T dd0 = q0 - x0[jj], dd1 = q1 - x1[jj], dd2 = q2 - x2[jj];
+    auto terms = [&](int base, T u, T uu) {
+      put(base, u, uu);
+      if (JAC) {
+        const T u0 = u * d0, u1 = u * d1, u2 = u * d2;
+        const T uu0 = uu * dd0, uu1 = uu * dd1, uu2 = uu * dd2;
+        put(base + 1, u0, uu0), put(base + 2, u1, uu1), put(base + 3, u2, uu2);
+        put(base + 4, u0 * d0, uu0 * dd0), put(base + 5, u1 * d1, uu1 * dd1), put(base + 6, u2 * d2, uu2 * dd2);
+      }
+    };
+    const T w = weight<T>(lb[j] - mm), ww = weight<T>(lb[jj] - mm);
+    terms(0, w, ww);
+    if (NU > 1) terms(KU, JAC ? w * (ya[j] - T(0)) : w * ya[j], JAC ? ww * (ya[jj] - T(0)) : ww * ya[jj]);
+    if (NU > 2) terms(2 * KU, JAC ? w * (yb[j] - T(0)) : w * yb[j], JAC ? ww * (yb[jj] - T(0)) : ww * yb[jj]);
+  }
+  alignas(64) T t[K];
+  lane_sums<T, K>(part, t);
+  for (int c = 0; c < NU; ++c)
+    for (int k = 0; k < KU; ++k) A[7 * c + k] += t[c * KU + k];
+}
+
+// a block cut at nb < NB, padded to NB: x_d with q_d (Δ = 0), y with 0; the pointers are moved to the copies
+template <class T>
+static inline void pad_block(int64_t nb, T q0, T q1, T q2, const T*& x0, const T*& x1, const T*& x2, const T*& ya,
+                             const T*& yb, T (&buf)[5][NB]) {
+  const T qs[3] = {q0, q1, q2};
+  const T** src[5] = {&x0, &x1, &x2, &ya, &yb};
+  for (int r = 0; r < 5; ++r) {
+    for (int64_t j = 0; j < NB; ++j) buf[r][j] = j < nb ? (*src[r])[j] : r < 3 ? qs[r] : T(0);
+    *src[r] = buf[r];
+  }
 }
 
 // Prediction (with_jac = false) or prediction and first derivatives, for queries q [E, B, 3] in T:
@@ -320,7 +357,6 @@ void predict_impl(int64_t E, int64_t B, int64_t N, int64_t P, const T* q, const 
   const std::vector<float> boxes = block_boxes(E, N, xt, len, nbmax);
   const std::vector<float> gboxes = group_boxes(E, boxes, len, nbmax, ngmax);
   std::vector<int64_t> counts(stats != nullptr ? static_cast<size_t>(E * qblocks * NSTATS) : 0, 0);
-  const int nout = P == 1 ? 2 : 1;
   run_tasks(E * qblocks, nthreads, [&](int64_t task) {
     const int64_t e = task / qblocks, b0 = (task % qblocks) * QB, nq = std::min(QB, B - b0);
     const int64_t n = len[e], nblk = (n + NB - 1) / NB, ngrp = (nblk + GB - 1) / GB;
@@ -340,7 +376,7 @@ void predict_impl(int64_t E, int64_t B, int64_t N, int64_t P, const T* q, const 
     float qf[QB][3], sf[2][3];
     bool gm[QB][2];
     int64_t tests = 0;
-    alignas(64) T lb[NB], w[NB], wy[NB];
+    alignas(64) T lb[NB], pad[5][NB];
     for (int64_t p = 0; p < P; ++p)
       for (int d = 0; d < 3; ++d) sf[p][d] = static_cast<float>(se[p * 3 + d]);
     for (int64_t i = 0; i < nq; ++i)
@@ -356,23 +392,23 @@ void predict_impl(int64_t E, int64_t B, int64_t N, int64_t P, const T* q, const 
       const T q0 = qi[0], q1 = qi[1], q2 = qi[2];
       const T* sp = se + p * 3;
       const T *bx0 = x0 + j0, *bx1 = x1 + j0, *bx2 = x2 + j0;
-      const T bm = block_logits<T>(bx0, bx1, bx2, nb, q0, q1, q2, sp[0], sp[1], sp[2], lb, nullptr, nullptr, nullptr);
+      const T* ya = y0 + (P == 1 ? 0 : p) * N + j0;
+      const T* yb = P == 1 ? ya + N : ya;
+      if (nb < NB) pad_block(nb, q0, q1, q2, bx0, bx1, bx2, ya, yb, pad);
+      const T bm = masked_logits<T, false>(bx0, bx1, bx2, nb, -1, q0, q1, q2, sp[0], sp[1], sp[2], lb, nullptr,
+                                           nullptr, nullptr);
       T* A = acc[i][p];
       if (bm > m[i][p]) {
         rescale(A, 21, m[i][p], bm);
         m[i][p] = bm;
       }
-      A[0] += block_weights(lb, nb, m[i][p], w);
-      if (with_jac) delta_moments(w, bx0, bx1, bx2, q0, q1, q2, nb, A + 1);
-      for (int o = 0; o < nout; ++o) {
-        const T* yo = y0 + (P == 1 ? o : p) * N + j0;
-        T* C = A + 7 + 7 * o;
-        if (!with_jac) {
-          C[0] += weighted_sum(w, yo, T(0), nb, static_cast<T*>(nullptr));
-          continue;
-        }
-        C[0] += weighted_sum(w, yo, T(0), nb, wy);
-        delta_moments(wy, bx0, bx1, bx2, q0, q1, q2, nb, C + 1);
+      const T mm = m[i][p];
+      if (with_jac) {
+        if (P == 1) predict_block<T, 3, true>(lb, bx0, bx1, bx2, q0, q1, q2, ya, yb, mm, A);
+        else predict_block<T, 2, true>(lb, bx0, bx1, bx2, q0, q1, q2, ya, yb, mm, A);
+      } else {
+        if (P == 1) predict_block<T, 3, false>(lb, bx0, bx1, bx2, q0, q1, q2, ya, yb, mm, A);
+        else predict_block<T, 2, false>(lb, bx0, bx1, bx2, q0, q1, q2, ya, yb, mm, A);
       }
     };
     // first the block with the best bound (the first of equals); a group whose bound is no better than
@@ -500,8 +536,7 @@ void loo_impl(int64_t E, int64_t M, int64_t N, int64_t P, const int64_t* qidx, c
         m[i][p] = static_cast<T>(NEG);
         for (int k = 0; k < 30; ++k) acc[i][p][k] = 0;
       }
-    alignas(64) T lb[NB], w[NB], D[3][NB], wy[NB];
-    const int nout = P == 1 ? 2 : 1;
+    alignas(64) T lb[NB], D[3][NB], pad[5][NB];
     float qf[QB][3], sf[2][3];
     bool gm[QB][2];
     int64_t tests = 0;
@@ -521,26 +556,26 @@ void loo_impl(int64_t E, int64_t M, int64_t N, int64_t P, const int64_t* qidx, c
       const T *bx0 = x0 + j0, *bx1 = x1 + j0, *bx2 = x2 + j0;
       const T q0 = x0[self], q1 = x1[self], q2 = x2[self];
       const T* sp = se + p * 3;
-      T bm = block_logits<T>(bx0, bx1, bx2, nb, q0, q1, q2, sp[0], sp[1], sp[2], lb, D[0], D[1], D[2]);
-      if (self >= j0 && self < j0 + nb) {
-        lb[self - j0] = static_cast<T>(NEG);
-        bm = static_cast<T>(NEG);
-#pragma omp simd reduction(max : bm)
-        for (int64_t j = 0; j < nb; ++j) bm = bm > lb[j] ? bm : lb[j];
-      }
+      const int64_t ca = P == 1 ? 0 : p;  // the output column(s): ca, and 1 when P = 1
+      const T* ya = y0 + ca * N + j0;
+      const T* yb = P == 1 ? ya + N : ya;
+      const T sa = y0[ca * N + self], sb = P == 1 ? y0[N + self] : sa;
+      if (nb < NB) pad_block(nb, q0, q1, q2, bx0, bx1, bx2, ya, yb, pad);
+      const T bm = masked_logits<T, true>(bx0, bx1, bx2, nb, self - j0, q0, q1, q2, sp[0], sp[1], sp[2], lb, D[0],
+                                          D[1], D[2]);
       if (bm <= static_cast<T>(0.5f * NEG)) return;  // only the masked self row in this block
       T* A = acc[i][p];
       if (bm > m[i][p]) {
         rescale(A, 30, m[i][p], bm);
         m[i][p] = bm;
       }
-      A[0] += block_weights(lb, nb, m[i][p], w);
-      moments(w, D[0], D[1], D[2], nb, want_h, A + 1);
-      for (int o = 0; o < nout; ++o) {
-        const int64_t oc = P == 1 ? o : p;  // the output column
-        T* Bo = A + 10 + 10 * o;
-        Bo[0] += weighted_sum(w, y0 + oc * N + j0, y0[oc * N + self], nb, wy);
-        moments(wy, D[0], D[1], D[2], nb, want_h, Bo + 1);
+      const T mm = m[i][p];
+      if (want_h) {
+        if (P == 1) loo_block<T, 3, true>(lb, D[0], D[1], D[2], ya, yb, sa, sb, mm, A);
+        else loo_block<T, 2, true>(lb, D[0], D[1], D[2], ya, yb, sa, sb, mm, A);
+      } else {
+        if (P == 1) loo_block<T, 3, false>(lb, D[0], D[1], D[2], ya, yb, sa, sb, mm, A);
+        else loo_block<T, 2, false>(lb, D[0], D[1], D[2], ya, yb, sa, sb, mm, A);
       }
     };
     auto wanted = [&](int64_t p) { return active == nullptr || active[e * P + p] != 0; };
