@@ -235,12 +235,12 @@ constexpr int PB[6] = {0, 1, 2, 1, 2, 2};
 static_assert(NB == 2 * L, "the fused block passes give lane l the centres l and l + L of a block");
 static_assert(L == 16, "lane_sums unrolls lane_sum's four rounds");
 
-// t[k] = lane_sum(a + k L) for k < K, all K trees at once: lane_sum is four rounds of adjacent-pair sums and
-// no pair straddles two sums, so each round is one flat pass over all of them (the same additions)
+// t[k] = lane_sum over the lanes of sum k for k < K, from its first round b[k L / 2 + i] = a_2i + a_2i+1 (lanes
+// a): lane_sum's other rounds are adjacent-pair sums too and no pair straddles two sums, so each round is one flat
+// pass over all of them (the same additions)
 template <class T, int K>
-static inline void lane_sums(const T* __restrict__ a, T* __restrict__ t) {
-  alignas(64) T b[K * 8], c[K * 4], d[K * 2];
-  for (int i = 0; i < K * 8; ++i) b[i] = a[2 * i] + a[2 * i + 1];
+static inline void lane_sums(const T* __restrict__ b, T* __restrict__ t) {
+  alignas(64) T c[K * 4], d[K * 2];
   for (int i = 0; i < K * 4; ++i) c[i] = b[2 * i] + b[2 * i + 1];
   for (int i = 0; i < K * 2; ++i) d[i] = c[2 * i] + c[2 * i + 1];
   for (int k = 0; k < K; ++k) t[k] = d[2 * k] + d[2 * k + 1];
@@ -274,24 +274,32 @@ static inline void loo_block(const T* __restrict__ lb, const T* __restrict__ Da,
                              const T* __restrict__ Dc, const T* __restrict__ ya, const T* __restrict__ yb, T sa,
                              T sb, T mm, T* __restrict__ A) {
   constexpr int KU = H ? 10 : 4, K = NU * KU;
-  alignas(64) T part[K * L];
-  for (int l = 0; l < L; ++l) {
-    const int j = l, jj = l + L;
-    auto put = [&](int k, T v, T vv) { part[k * L + l] = (T(0) + v) + vv; };
-    auto terms = [&](int base, T u, T uu) {
-      const T a = u * Da[j], b = u * Db[j], c = u * Dc[j];
-      const T aa = uu * Da[jj], bb = uu * Db[jj], cc = uu * Dc[jj];
-      put(base, u, uu), put(base + 1, a, aa), put(base + 2, b, bb), put(base + 3, c, cc);
+  alignas(64) T part[K * L / 2];
+  for (int i = 0; i < L / 2; ++i) {
+    // lanes 2i and 2i + 1 (centres j, j + L and o, o + L), joined: lane_sum's first round
+    const int j = 2 * i, jj = j + L, o = j + 1, oo = o + L;
+    auto put = [&](int k, T v, T vv, T u, T uu) { part[k * L / 2 + i] = ((T(0) + v) + vv) + ((T(0) + u) + uu); };
+    auto terms = [&](int base, T v, T vv, T u, T uu) {
+      const T a = v * Da[j], b = v * Db[j], c = v * Dc[j];
+      const T aa = vv * Da[jj], bb = vv * Db[jj], cc = vv * Dc[jj];
+      const T e = u * Da[o], f = u * Db[o], g = u * Dc[o];
+      const T ee = uu * Da[oo], ff = uu * Db[oo], gg = uu * Dc[oo];
+      put(base, v, vv, u, uu), put(base + 1, a, aa, e, ee), put(base + 2, b, bb, f, ff);
+      put(base + 3, c, cc, g, gg);
       if (H) {
-        put(base + 4, a * Da[j], aa * Da[jj]), put(base + 5, a * Db[j], aa * Db[jj]);
-        put(base + 6, a * Dc[j], aa * Dc[jj]), put(base + 7, b * Db[j], bb * Db[jj]);
-        put(base + 8, b * Dc[j], bb * Dc[jj]), put(base + 9, c * Dc[j], cc * Dc[jj]);
+        put(base + 4, a * Da[j], aa * Da[jj], e * Da[o], ee * Da[oo]);
+        put(base + 5, a * Db[j], aa * Db[jj], e * Db[o], ee * Db[oo]);
+        put(base + 6, a * Dc[j], aa * Dc[jj], e * Dc[o], ee * Dc[oo]);
+        put(base + 7, b * Db[j], bb * Db[jj], f * Db[o], ff * Db[oo]);
+        put(base + 8, b * Dc[j], bb * Dc[jj], f * Dc[o], ff * Dc[oo]);
+        put(base + 9, c * Dc[j], cc * Dc[jj], g * Dc[o], gg * Dc[oo]);
       }
     };
     const T w = weight<T>(lb[j] - mm), ww = weight<T>(lb[jj] - mm);
-    terms(0, w, ww);
-    if (NU > 1) terms(KU, w * (ya[j] - sa), ww * (ya[jj] - sa));
-    if (NU > 2) terms(2 * KU, w * (yb[j] - sb), ww * (yb[jj] - sb));
+    const T x = weight<T>(lb[o] - mm), xx = weight<T>(lb[oo] - mm);
+    terms(0, w, ww, x, xx);
+    if (NU > 1) terms(KU, w * (ya[j] - sa), ww * (ya[jj] - sa), x * (ya[o] - sa), xx * (ya[oo] - sa));
+    if (NU > 2) terms(2 * KU, w * (yb[j] - sb), ww * (yb[jj] - sb), x * (yb[o] - sb), xx * (yb[oo] - sb));
   }
   alignas(64) T t[K];
   lane_sums<T, K>(part, t);
@@ -306,25 +314,33 @@ static inline void predict_block(const T* __restrict__ lb, const T* __restrict__
                                  const T* __restrict__ x2, T q0, T q1, T q2, const T* __restrict__ ya,
                                  const T* __restrict__ yb, T mm, T* __restrict__ A) {
   constexpr int KU = JAC ? 7 : 1, K = NU * KU;
-  alignas(64) T part[K * L];
-  for (int l = 0; l < L; ++l) {
-    const int j = l, jj = l + L;
-    auto put = [&](int k, T v, T vv) { part[k * L + l] = (T(0) + v) + vv; };
-    const T d0 = q0 - x0[j], d1 = q1 - x1[j], d2 = q2 - x2[j];
-    const T dd0 = q0 - x0[jj], dd1 = q1 - x1[jj], dd2 = q2 - x2[jj];
-    auto terms = [&](int base, T u, T uu) {
-      put(base, u, uu);
+  alignas(64) T part[K * L / 2];
+  for (int i = 0; i < L / 2; ++i) {
+    const int j = 2 * i, jj = j + L, o = j + 1, oo = o + L;  // lanes 2i and 2i + 1, as in loo_block
+    auto put = [&](int k, T v, T vv, T u, T uu) { part[k * L / 2 + i] = ((T(0) + v) + vv) + ((T(0) + u) + uu); };
+    auto terms = [&](int base, T v, T vv, T u, T uu) {
+      put(base, v, vv, u, uu);
       if (JAC) {
-        const T u0 = u * d0, u1 = u * d1, u2 = u * d2;
-        const T uu0 = uu * dd0, uu1 = uu * dd1, uu2 = uu * dd2;
-        put(base + 1, u0, uu0), put(base + 2, u1, uu1), put(base + 3, u2, uu2);
-        put(base + 4, u0 * d0, uu0 * dd0), put(base + 5, u1 * d1, uu1 * dd1), put(base + 6, u2 * d2, uu2 * dd2);
+        const T* xs[3] = {x0, x1, x2};
+        const T qs[3] = {q0, q1, q2};
+        for (int d = 0; d < 3; ++d) {
+          const T dj = qs[d] - xs[d][j], djj = qs[d] - xs[d][jj], dO = qs[d] - xs[d][o], dOO = qs[d] - xs[d][oo];
+          const T vd = v * dj, vvd = vv * djj, ud = u * dO, uud = uu * dOO;
+          put(base + 1 + d, vd, vvd, ud, uud);
+          put(base + 4 + d, vd * dj, vvd * djj, ud * dO, uud * dOO);
+        }
       }
     };
     const T w = weight<T>(lb[j] - mm), ww = weight<T>(lb[jj] - mm);
-    terms(0, w, ww);
-    if (NU > 1) terms(KU, JAC ? w * (ya[j] - T(0)) : w * ya[j], JAC ? ww * (ya[jj] - T(0)) : ww * ya[jj]);
-    if (NU > 2) terms(2 * KU, JAC ? w * (yb[j] - T(0)) : w * yb[j], JAC ? ww * (yb[jj] - T(0)) : ww * yb[jj]);
+    const T x = weight<T>(lb[o] - mm), xx = weight<T>(lb[oo] - mm);
+    terms(0, w, ww, x, xx);
+    if (JAC) {
+      if (NU > 1) terms(KU, w * (ya[j] - T(0)), ww * (ya[jj] - T(0)), x * (ya[o] - T(0)), xx * (ya[oo] - T(0)));
+      if (NU > 2) terms(2 * KU, w * (yb[j] - T(0)), ww * (yb[jj] - T(0)), x * (yb[o] - T(0)), xx * (yb[oo] - T(0)));
+    } else {
+      if (NU > 1) terms(KU, w * ya[j], ww * ya[jj], x * ya[o], xx * ya[oo]);
+      if (NU > 2) terms(2 * KU, w * yb[j], ww * yb[jj], x * yb[o], xx * yb[oo]);
+    }
   }
   alignas(64) T t[K];
   lane_sums<T, K>(part, t);
@@ -530,25 +546,36 @@ void loo_impl(int64_t E, int64_t M, int64_t N, int64_t P, const int64_t* qidx, c
     const float* gx = gboxes.data() + e * ngmax * 6;
     // per (row, p): m; A[0] Σw, A[1+d] ΣwD_d, A[4+k] ΣwD_aD_b, per output o (b = 10 + 10 o):
     // A[b] Σwy, A[b+1+d] ΣwyD_d, A[b+4+k] ΣwyD_aD_b   (y shifted by the query row's y)
-    T m[QB][2], acc[QB][2][30];
-    for (int64_t i = 0; i < nq; ++i)
+    T m[2][QB], acc[QB][2][30];
+    for (int64_t i = 0; i < QB; ++i)
       for (int p = 0; p < 2; ++p) {
-        m[i][p] = static_cast<T>(NEG);
+        m[p][i] = static_cast<T>(NEG);
         for (int k = 0; k < 30; ++k) acc[i][p][k] = 0;
       }
     alignas(64) T lb[NB], D[3][NB], pad[5][NB];
-    float qf[QB][3], sf[2][3];
-    bool gm[QB][2];
-    int64_t tests = 0;
+    // per row (padded to QB): the query in float, its own block (-1: an unused row), whether (row, p) is
+    // computed; gm: whether the current group can reach (row, p)
+    alignas(64) float qf[3][QB], ub[2][QB];
+    float sf[2][3];
+    int64_t own[QB];
+    bool ok[2][QB], gm[2][QB];
+    int64_t tests = 0, nok = 0;
+    auto wanted = [&](int64_t p) { return active == nullptr || active[e * P + p] != 0; };
     for (int64_t p = 0; p < P; ++p)
       for (int d = 0; d < 3; ++d) sf[p][d] = static_cast<float>(se[p * 3 + d]);
-    for (int64_t i = 0; i < nq; ++i) {
-      const int64_t self = qidx[e * M + r0 + i];
-      for (int d = 0; d < 3; ++d) qf[i][d] = self < 0 || self >= n ? 0.0f : static_cast<float>(x0[d * N + self]);
+    for (int64_t i = 0; i < QB; ++i) {
+      const int64_t self = i < nq ? qidx[e * M + r0 + i] : -1;
+      const bool valid = self >= 0 && self < n;
+      own[i] = valid ? self / NB : -1;
+      for (int d = 0; d < 3; ++d) qf[d][i] = valid ? static_cast<float>(x0[d * N + self]) : 0.0f;
+      for (int p = 0; p < 2; ++p) ok[p][i] = valid && p < P && wanted(p), nok += ok[p][i];
     }
-    auto bound = [&](const float* box, int64_t i, int64_t p) {
-      ++tests;
-      return box_bound(box, qf[i][0], qf[i][1], qf[i][2], sf[p][0], sf[p][1], sf[p][2]);
+    // ub[p][i]: the bound of one box for every row (box_bound, all rows at once)
+    auto bounds = [&](const float* box) {
+      const float b[6] = {box[0], box[1], box[2], box[3], box[4], box[5]};
+      for (int64_t p = 0; p < P; ++p)
+        for (int64_t i = 0; i < QB; ++i)
+          ub[p][i] = box_bound(b, qf[0][i], qf[1][i], qf[2][i], sf[p][0], sf[p][1], sf[p][2]);
     };
     auto visit = [&](int64_t i, int64_t p, int64_t self, int64_t k) {
       const int64_t j0 = k * NB, nb = std::min(NB, n - j0);
@@ -565,11 +592,11 @@ void loo_impl(int64_t E, int64_t M, int64_t N, int64_t P, const int64_t* qidx, c
                                           D[1], D[2]);
       if (bm <= static_cast<T>(0.5f * NEG)) return;  // only the masked self row in this block
       T* A = acc[i][p];
-      if (bm > m[i][p]) {
-        rescale(A, 30, m[i][p], bm);
-        m[i][p] = bm;
+      if (bm > m[p][i]) {
+        rescale(A, 30, m[p][i], bm);
+        m[p][i] = bm;
       }
-      const T mm = m[i][p];
+      const T mm = m[p][i];
       if (want_h) {
         if (P == 1) loo_block<T, 3, true>(lb, D[0], D[1], D[2], ya, yb, sa, sb, mm, A);
         else loo_block<T, 2, true>(lb, D[0], D[1], D[2], ya, yb, sa, sb, mm, A);
@@ -578,7 +605,6 @@ void loo_impl(int64_t E, int64_t M, int64_t N, int64_t P, const int64_t* qidx, c
         else loo_block<T, 2, false>(lb, D[0], D[1], D[2], ya, yb, sa, sb, mm, A);
       }
     };
-    auto wanted = [&](int64_t p) { return active == nullptr || active[e * P + p] != 0; };
     // first the row's own block (its box holds the query, so its bound is the best), then the rest
     for (int64_t i = 0; i < nq; ++i) {
       const int64_t self = qidx[e * M + r0 + i];
@@ -590,22 +616,23 @@ void loo_impl(int64_t E, int64_t M, int64_t N, int64_t P, const int64_t* qidx, c
         }
     }
     for (int64_t g = 0; g < ngrp; ++g) {
+      bounds(gx + g * 6);
+      tests += nok;
       bool any = false;
-      for (int64_t i = 0; i < nq; ++i) {
-        const int64_t self = qidx[e * M + r0 + i];
-        for (int64_t p = 0; p < P; ++p) {
-          gm[i][p] = self >= 0 && self < n && wanted(p) && reaches(bound(gx + g * 6, i, p), m[i][p]);
-          any |= gm[i][p];
+      for (int64_t p = 0; p < P; ++p)
+        for (int64_t i = 0; i < QB; ++i) {
+          gm[p][i] = ok[p][i] && reaches(ub[p][i], m[p][i]);
+          any |= gm[p][i];
         }
-      }
       if (!any) continue;
       for (int64_t k = g * GB; k < std::min(nblk, (g + 1) * GB); ++k) {
+        bounds(bx + k * 6);
         for (int64_t i = 0; i < nq; ++i) {
-          const int64_t self = qidx[e * M + r0 + i];
-          if (self < 0 || self >= n || k == self / NB) continue;
+          if (k == own[i]) continue;
           for (int64_t p = 0; p < P; ++p) {
-            if (!gm[i][p] || !reaches(bound(bx + k * 6, i, p), m[i][p])) continue;
-            visit(i, p, self, k);
+            if (!gm[p][i]) continue;
+            ++tests;
+            if (reaches(ub[p][i], m[p][i])) visit(i, p, qidx[e * M + r0 + i], k);
           }
         }
       }
@@ -619,13 +646,13 @@ void loo_impl(int64_t E, int64_t M, int64_t N, int64_t P, const int64_t* qidx, c
           if (!wanted(p)) continue;
           const T* sp = se + p * 3;
           for (int64_t k = 0; k < nblk; ++k) {
-            if (!reaches(box_bound(bx + k * 6, qf[i][0], qf[i][1], qf[i][2], sf[p][0], sf[p][1], sf[p][2]), m[i][p]))
+            if (!reaches(box_bound(bx + k * 6, qf[0][i], qf[1][i], qf[2][i], sf[p][0], sf[p][1], sf[p][2]), m[p][i]))
               continue;
             const int64_t j0 = k * NB, nb = std::min(NB, n - j0);
             block_logits<T>(x0 + j0, x1 + j0, x2 + j0, nb, x0[self], x1[self], x2[self], sp[0], sp[1], sp[2], lb,
                             nullptr, nullptr, nullptr);
             int64_t c = 0;
-            for (int64_t j = 0; j < nb; ++j) c += j0 + j != self && !(lb[j] - m[i][p] < static_cast<T>(CUT));
+            for (int64_t j = 0; j < nb; ++j) c += j0 + j != self && !(lb[j] - m[p][i] < static_cast<T>(CUT));
             cnt[seen[(i * 2 + p) * nblk + k] ? 2 : 4] += c;
           }
         }
