@@ -237,13 +237,16 @@ static_assert(L == 16, "lane_sums unrolls lane_sum's four rounds");
 
 // t[k] = lane_sum over the lanes of sum k for k < K, from its first round b[k L / 2 + i] = a_2i + a_2i+1 (lanes
 // a): lane_sum's other rounds are adjacent-pair sums too and no pair straddles two sums, so each round is one flat
-// pass over all of them (the same additions)
+// pass over all of them (the same additions). The lanes are taken without their starting zero (a lane is 0 + v_l +
+// v_(l+L), in that order) and that zero is added to the tree's result instead: (0 + a) + b = 0 + (a + b) and
+// (0 + a) + (0 + b) = 0 + (a + b) bit for bit (IEEE, no NaN: the zero only turns a -0 into +0, and a sum is -0 only
+// when both its terms are), so it is the same value.
 template <class T, int K>
 static inline void lane_sums(const T* __restrict__ b, T* __restrict__ t) {
   alignas(64) T c[K * 4], d[K * 2];
   for (int i = 0; i < K * 4; ++i) c[i] = b[2 * i] + b[2 * i + 1];
   for (int i = 0; i < K * 2; ++i) d[i] = c[2 * i] + c[2 * i + 1];
-  for (int k = 0; k < K; ++k) t[k] = d[2 * k] + d[2 * k + 1];
+  for (int k = 0; k < K; ++k) t[k] = T(0) + (d[2 * k] + d[2 * k + 1]);
 }
 
 // logits of one query against a block of NB centres (x padded past nb) into lb, with NEG for j >= nb and
@@ -278,7 +281,7 @@ static inline void loo_block(const T* __restrict__ lb, const T* __restrict__ Da,
   for (int i = 0; i < L / 2; ++i) {
     // lanes 2i and 2i + 1 (centres j, j + L and o, o + L), joined: lane_sum's first round
     const int j = 2 * i, jj = j + L, o = j + 1, oo = o + L;
-    auto put = [&](int k, T v, T vv, T u, T uu) { part[k * L / 2 + i] = ((T(0) + v) + vv) + ((T(0) + u) + uu); };
+    auto put = [&](int k, T v, T vv, T u, T uu) { part[k * L / 2 + i] = (v + vv) + (u + uu); };
     auto terms = [&](int base, T v, T vv, T u, T uu) {
       const T a = v * Da[j], b = v * Db[j], c = v * Dc[j];
       const T aa = vv * Da[jj], bb = vv * Db[jj], cc = vv * Dc[jj];
@@ -317,7 +320,7 @@ static inline void predict_block(const T* __restrict__ lb, const T* __restrict__
   alignas(64) T part[K * L / 2];
   for (int i = 0; i < L / 2; ++i) {
     const int j = 2 * i, jj = j + L, o = j + 1, oo = o + L;  // lanes 2i and 2i + 1, as in loo_block
-    auto put = [&](int k, T v, T vv, T u, T uu) { part[k * L / 2 + i] = ((T(0) + v) + vv) + ((T(0) + u) + uu); };
+    auto put = [&](int k, T v, T vv, T u, T uu) { part[k * L / 2 + i] = (v + vv) + (u + uu); };
     auto terms = [&](int base, T v, T vv, T u, T uu) {
       put(base, v, vv, u, uu);
       if (JAC) {
@@ -554,11 +557,11 @@ void loo_impl(int64_t E, int64_t M, int64_t N, int64_t P, const int64_t* qidx, c
       }
     alignas(64) T lb[NB], D[3][NB], pad[5][NB];
     // per row (padded to QB): the query in float, its own block (-1: an unused row), whether (row, p) is
-    // computed; gm: whether the current group can reach (row, p)
+    // computed; gm: whether the current group can reach (row, p), vis: whether (row, p) visits the current block
     alignas(64) float qf[3][QB], ub[2][QB];
     float sf[2][3];
     int64_t own[QB];
-    bool ok[2][QB], gm[2][QB];
+    bool ok[2][QB], gm[2][QB], vis[2][QB];
     int64_t tests = 0, nok = 0;
     auto wanted = [&](int64_t p) { return active == nullptr || active[e * P + p] != 0; };
     for (int64_t p = 0; p < P; ++p)
@@ -627,14 +630,18 @@ void loo_impl(int64_t E, int64_t M, int64_t N, int64_t P, const int64_t* qidx, c
       if (!any) continue;
       for (int64_t k = g * GB; k < std::min(nblk, (g + 1) * GB); ++k) {
         bounds(bx + k * 6);
-        for (int64_t i = 0; i < nq; ++i) {
-          if (k == own[i]) continue;
-          for (int64_t p = 0; p < P; ++p) {
-            if (!gm[p][i]) continue;
-            ++tests;
-            if (reaches(ub[p][i], m[p][i])) visit(i, p, qidx[e * M + r0 + i], k);
+        bool hit = false;
+        for (int64_t p = 0; p < P; ++p)
+          for (int64_t i = 0; i < QB; ++i) {
+            const bool tested = gm[p][i] && k != own[i];
+            tests += tested;
+            vis[p][i] = tested && reaches(ub[p][i], m[p][i]);
+            hit |= vis[p][i];
           }
-        }
+        if (!hit) continue;
+        for (int64_t i = 0; i < nq; ++i)
+          for (int64_t p = 0; p < P; ++p)
+            if (vis[p][i]) visit(i, p, qidx[e * M + r0 + i], k);
       }
     }
     if (cnt != nullptr) {  // the exact floor: pairs whose final weight is not zero (the self row excluded)
