@@ -390,19 +390,30 @@ void predict_impl(int64_t E, int64_t B, int64_t N, int64_t P, const T* q, const 
     const float* gx = gboxes.data() + e * ngmax * 6;
     // per (query, p): A[0] Σw, A[1+d] ΣwΔ_d, A[4+d] ΣwD_d; per output (c = 7 + 7 o): A[c] Σwy,
     // A[c+1+d] ΣwyΔ_d, A[c+4+d] ΣwyD_d
-    T m[QB][2], acc[QB][2][21];
-    int64_t first[QB][2];
-    float qf[QB][3], sf[2][3];
-    bool gm[QB][2];
+    T m[2][QB], acc[QB][2][21];
+    int64_t first[2][QB];
+    // per query (padded to QB) in float; ub[p][i]: the bound of the current box, gm: whether the current group
+    // can reach (query, p), vis: whether (query, p) visits the current block
+    alignas(64) float qf[3][QB], ub[2][QB];
+    float sf[2][3];
+    bool act[QB], gm[2][QB], vis[2][QB];
     int64_t tests = 0;
     alignas(64) T lb[NB], pad[5][NB];
     for (int64_t p = 0; p < P; ++p)
       for (int d = 0; d < 3; ++d) sf[p][d] = static_cast<float>(se[p * 3 + d]);
-    for (int64_t i = 0; i < nq; ++i)
-      for (int d = 0; d < 3; ++d) qf[i][d] = static_cast<float>(q[(e * B + b0 + i) * 3 + d]);
-    auto bound = [&](const float* box, int64_t i, int64_t p) {
-      ++tests;
-      return box_bound(box, qf[i][0], qf[i][1], qf[i][2], sf[p][0], sf[p][1], sf[p][2]);
+    for (int64_t i = 0; i < QB; ++i) {
+      act[i] = i < nq;
+      for (int d = 0; d < 3; ++d) qf[d][i] = i < nq ? static_cast<float>(q[(e * B + b0 + i) * 3 + d]) : 0.0f;
+      for (int64_t p = 0; p < 2; ++p) {
+        m[p][i] = static_cast<T>(NEG), first[p][i] = -1;
+        for (int k = 0; k < 21; ++k) acc[i][p][k] = 0;
+      }
+    }
+    auto bounds = [&](const float* box) {  // box_bound for every query at once
+      const float bb[6] = {box[0], box[1], box[2], box[3], box[4], box[5]};
+      for (int64_t p = 0; p < P; ++p)
+        for (int64_t i = 0; i < QB; ++i)
+          ub[p][i] = box_bound(bb, qf[0][i], qf[1][i], qf[2][i], sf[p][0], sf[p][1], sf[p][2]);
     };
     auto visit = [&](int64_t i, int64_t p, int64_t k) {
       const int64_t j0 = k * NB, nb = std::min(NB, n - j0);
@@ -417,11 +428,11 @@ void predict_impl(int64_t E, int64_t B, int64_t N, int64_t P, const T* q, const 
       const T bm = masked_logits<T, false>(bx0, bx1, bx2, nb, -1, q0, q1, q2, sp[0], sp[1], sp[2], lb, nullptr,
                                            nullptr, nullptr);
       T* A = acc[i][p];
-      if (bm > m[i][p]) {
-        rescale(A, 21, m[i][p], bm);
-        m[i][p] = bm;
+      if (bm > m[p][i]) {
+        rescale(A, 21, m[p][i], bm);
+        m[p][i] = bm;
       }
-      const T mm = m[i][p];
+      const T mm = m[p][i];
       if (with_jac) {
         if (P == 1) predict_block<T, 3, true>(lb, bx0, bx1, bx2, q0, q1, q2, ya, yb, mm, A);
         else predict_block<T, 2, true>(lb, bx0, bx1, bx2, q0, q1, q2, ya, yb, mm, A);
@@ -432,38 +443,47 @@ void predict_impl(int64_t E, int64_t B, int64_t N, int64_t P, const T* q, const 
     };
     // first the block with the best bound (the first of equals); a group whose bound is no better than
     // the best so far holds no better block
-    for (int64_t i = 0; i < nq; ++i) {
-      for (int64_t p = 0; p < 2; ++p) {
-        m[i][p] = static_cast<T>(NEG), first[i][p] = -1;
-        for (int k = 0; k < 21; ++k) acc[i][p][k] = 0;
-        if (p >= P || nblk == 0) continue;
+    for (int64_t i = 0; i < nq; ++i)
+      for (int64_t p = 0; p < P && nblk > 0; ++p) {
+        auto bound = [&](const float* box) {
+          ++tests;
+          return box_bound(box, qf[0][i], qf[1][i], qf[2][i], sf[p][0], sf[p][1], sf[p][2]);
+        };
         float best = NEG;
         for (int64_t g = 0; g < ngrp; ++g) {
-          if (!(bound(gx + g * 6, i, p) > best)) continue;
+          if (!(bound(gx + g * 6) > best)) continue;
           for (int64_t k = g * GB; k < std::min(nblk, (g + 1) * GB); ++k) {
-            const float ub = bound(bx + k * 6, i, p);
-            if (ub > best) best = ub, first[i][p] = k;
+            const float u = bound(bx + k * 6);
+            if (u > best) best = u, first[p][i] = k;
           }
         }
         if (cnt != nullptr) cnt[0] += 1;
-        if (first[i][p] >= 0) visit(i, p, first[i][p]);
+        if (first[p][i] >= 0) visit(i, p, first[p][i]);
       }
-    }
     for (int64_t g = 0; g < ngrp; ++g) {
+      bounds(gx + g * 6);
+      tests += nq * P;
       bool any = false;
-      for (int64_t i = 0; i < nq; ++i)
-        for (int64_t p = 0; p < P; ++p) {
-          gm[i][p] = reaches(bound(gx + g * 6, i, p), m[i][p]);
-          any |= gm[i][p];
+      for (int64_t p = 0; p < P; ++p)
+        for (int64_t i = 0; i < QB; ++i) {
+          gm[p][i] = act[i] && reaches(ub[p][i], m[p][i]);
+          any |= gm[p][i];
         }
       if (!any) continue;
       for (int64_t k = g * GB; k < std::min(nblk, (g + 1) * GB); ++k) {
-        for (int64_t i = 0; i < nq; ++i) {
-          for (int64_t p = 0; p < P; ++p) {
-            if (!gm[i][p] || k == first[i][p] || !reaches(bound(bx + k * 6, i, p), m[i][p])) continue;
-            visit(i, p, k);
+        bounds(bx + k * 6);
+        bool hit = false;
+        for (int64_t p = 0; p < P; ++p)
+          for (int64_t i = 0; i < QB; ++i) {
+            const bool tested = gm[p][i] && k != first[p][i];
+            tests += tested;
+            vis[p][i] = tested && reaches(ub[p][i], m[p][i]);
+            hit |= vis[p][i];
           }
-        }
+        if (!hit) continue;
+        for (int64_t i = 0; i < nq; ++i)
+          for (int64_t p = 0; p < P; ++p)
+            if (vis[p][i]) visit(i, p, k);
       }
     }
     if (cnt != nullptr) {  // the exact floor: pairs whose final weight is not zero
@@ -473,13 +493,13 @@ void predict_impl(int64_t E, int64_t B, int64_t N, int64_t P, const T* q, const 
         for (int64_t p = 0; p < P; ++p) {
           const T* sp = se + p * 3;
           for (int64_t k = 0; k < nblk; ++k) {
-            if (!reaches(box_bound(bx + k * 6, qf[i][0], qf[i][1], qf[i][2], sf[p][0], sf[p][1], sf[p][2]), m[i][p]))
+            if (!reaches(box_bound(bx + k * 6, qf[0][i], qf[1][i], qf[2][i], sf[p][0], sf[p][1], sf[p][2]), m[p][i]))
               continue;
             const int64_t j0 = k * NB, nb = std::min(NB, n - j0);
             block_logits<T>(x0 + j0, x1 + j0, x2 + j0, nb, qi[0], qi[1], qi[2], sp[0], sp[1], sp[2], lb, nullptr,
                             nullptr, nullptr);
             int64_t c = 0;
-            for (int64_t j = 0; j < nb; ++j) c += !(lb[j] - m[i][p] < static_cast<T>(CUT));
+            for (int64_t j = 0; j < nb; ++j) c += !(lb[j] - m[p][i] < static_cast<T>(CUT));
             cnt[seen[(i * 2 + p) * nblk + k] ? 2 : 4] += c;
           }
         }
