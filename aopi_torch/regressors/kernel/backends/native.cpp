@@ -233,7 +233,7 @@ constexpr int PA[6] = {0, 0, 0, 1, 1, 2};  // input pairs (a, b), a <= b, of the
 constexpr int PB[6] = {0, 1, 2, 1, 2, 2};
 
 static_assert(NB == 2 * L, "the fused block passes give lane l the centres l and l + L of a block");
-static_assert(L == 16, "lane_sums unrolls lane_sum's four rounds");
+static_assert(L == 16, "the fused block passes and lane_sums write out lane_sum's four rounds");
 
 // t[k] = lane_sum over the lanes of sum k for k < K, from its first round b[k L / 2 + i] = a_2i + a_2i+1 (lanes
 // a): lane_sum's other rounds are adjacent-pair sums too and no pair straddles two sums, so each round is one flat
