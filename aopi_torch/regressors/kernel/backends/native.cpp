@@ -67,15 +67,6 @@ static inline T lane_sum(const T* a) {
   return (c[0] + c[1]) + (c[2] + c[3]);
 }
 
-// body(j, lane) for j in [0, nb), lane = j % L, in increasing j within each lane
-template <class F>
-static inline void for_lanes(int64_t nb, F&& body) {
-  int64_t j = 0;
-  for (; j + L <= nb; j += L)
-    for (int l = 0; l < L; ++l) body(j + l, l);
-  for (int l = 0; j + l < nb; ++l) body(j + l, l);
-}
-
 // exp(x) for x in [CUT, 0] (Cephes expf polynomial; ~1 ulp); branch-free, no FMA.
 static inline float exp_neg(float x) {
   float t = x * 1.44269504088896341f;
@@ -241,70 +232,135 @@ static inline bool reaches(float ub, T m) {
 constexpr int PA[6] = {0, 0, 0, 1, 1, 2};  // input pairs (a, b), a <= b, of the 3x3 Hessian
 constexpr int PB[6] = {0, 1, 2, 1, 2, 2};
 
-// out[d] += Σ_j v_j D_dj; with hess also out[3 + k] += Σ_j (v_j D_{PA[k]}) D_{PB[k]} (lanes, one pass)
-template <class T>
-static inline void moments(const T* __restrict__ v, const T* __restrict__ Da, const T* __restrict__ Db,
-                           const T* __restrict__ Dc, int64_t nb, bool hess, T* __restrict__ out) {
-  alignas(64) T m0[L] = {}, m1[L] = {}, m2[L] = {};
-  if (!hess) {
-    for_lanes(nb, [&](int64_t j, int l) { m0[l] += v[j] * Da[j], m1[l] += v[j] * Db[j], m2[l] += v[j] * Dc[j]; });
-    out[0] += lane_sum(m0), out[1] += lane_sum(m1), out[2] += lane_sum(m2);
-    return;
-  }
-  alignas(64) T h0[L] = {}, h1[L] = {}, h2[L] = {}, h3[L] = {}, h4[L] = {}, h5[L] = {};
-  for_lanes(nb, [&](int64_t j, int l) {
-    const T a = v[j] * Da[j], b = v[j] * Db[j], c = v[j] * Dc[j];
-    m0[l] += a, m1[l] += b, m2[l] += c;
-    h0[l] += a * Da[j], h1[l] += a * Db[j], h2[l] += a * Dc[j];
-    h3[l] += b * Db[j], h4[l] += b * Dc[j], h5[l] += c * Dc[j];
-  });
-  out[0] += lane_sum(m0), out[1] += lane_sum(m1), out[2] += lane_sum(m2);
-  out[3] += lane_sum(h0), out[4] += lane_sum(h1), out[5] += lane_sum(h2);
-  out[6] += lane_sum(h3), out[7] += lane_sum(h4), out[8] += lane_sum(h5);
+static_assert(NB == 2 * L, "the fused block passes give lane l the centres l and l + L of a block");
+static_assert(L == 16, "the fused block passes and lane_sums write out lane_sum's four rounds");
+
+// t[k] = lane_sum over the lanes of sum k for k < K, from its first round b[k L / 2 + i] = a_2i + a_2i+1 (lanes
+// a): lane_sum's other rounds are adjacent-pair sums too and no pair straddles two sums, so each round is one flat
+// pass over all of them (the same additions). The lanes are taken without their starting zero (a lane is 0 + v_l +
+// v_(l+L), in that order) and that zero is added to the tree's result instead: (0 + a) + b = 0 + (a + b) and
+// (0 + a) + (0 + b) = 0 + (a + b) bit for bit (IEEE, no NaN: the zero only turns a -0 into +0, and a sum is -0 only
+// when both its terms are), so it is the same value.
+template <class T, int K>
+static inline void lane_sums(const T* __restrict__ b, T* __restrict__ t) {
+  alignas(64) T c[K * 4], d[K * 2];
+  for (int i = 0; i < K * 4; ++i) c[i] = b[2 * i] + b[2 * i + 1];
+  for (int i = 0; i < K * 2; ++i) d[i] = c[2 * i] + c[2 * i + 1];
+  for (int k = 0; k < K; ++k) t[k] = T(0) + (d[2 * k] + d[2 * k + 1]);
 }
 
-// out[k] += Σ_j v_j Δ_kj (Δ_k = q_k - x_kj), out[3 + k] += Σ_j (v_j Δ_kj) Δ_kj (lanes, one pass)
-template <class T>
-static inline void delta_moments(const T* __restrict__ v, const T* __restrict__ x0, const T* __restrict__ x1,
-                                 const T* __restrict__ x2, T q0, T q1, T q2, int64_t nb, T* __restrict__ out) {
-  alignas(64) T a0[L] = {}, a1[L] = {}, a2[L] = {}, c0[L] = {}, c1[L] = {}, c2[L] = {};
-  for_lanes(nb, [&](int64_t j, int l) {
+// logits of one query against a block of NB centres (x padded past nb) into lb, with NEG for j >= nb and
+// j == js (the masked self row), and D_d into D when given; the block maximum (NEG when all are masked)
+template <class T, bool WITH_D>
+static inline T masked_logits(const T* __restrict__ x0, const T* __restrict__ x1, const T* __restrict__ x2,
+                              int64_t nb, int64_t js, T q0, T q1, T q2, T s0, T s1, T s2, T* __restrict__ lb,
+                              T* __restrict__ Da, T* __restrict__ Db, T* __restrict__ Dc) {
+  T bm = static_cast<T>(NEG);
+#pragma omp simd reduction(max : bm)
+  for (int64_t j = 0; j < NB; ++j) {
     const T d0 = q0 - x0[j], d1 = q1 - x1[j], d2 = q2 - x2[j];
-    const T u0 = v[j] * d0, u1 = v[j] * d1, u2 = v[j] * d2;
-    a0[l] += u0, a1[l] += u1, a2[l] += u2;
-    c0[l] += u0 * d0, c1[l] += u1 * d1, c2[l] += u2 * d2;
-  });
-  out[0] += lane_sum(a0), out[1] += lane_sum(a1), out[2] += lane_sum(a2);
-  out[3] += lane_sum(c0), out[4] += lane_sum(c1), out[5] += lane_sum(c2);
-}
-
-// the weights of one visited block into w (from logits lb and running maximum mm); returns Σ w
-template <class T>
-static inline T block_weights(const T* __restrict__ lb, int64_t nb, T mm, T* __restrict__ w) {
-  alignas(64) T z[L] = {};
-  for_lanes(nb, [&](int64_t j, int l) {
-    const T v = weight<T>(lb[j] - mm);
-    w[j] = v;
-    z[l] += v;
-  });
-  return lane_sum(z);
-}
-
-// Σ_j w_j (y_j - shift) into out[0], and those products into wy (when given)
-template <class T>
-static inline T weighted_sum(const T* __restrict__ w, const T* __restrict__ y, T shift, int64_t nb,
-                             T* __restrict__ wy) {
-  alignas(64) T z[L] = {};
-  if (wy != nullptr) {
-    for_lanes(nb, [&](int64_t j, int l) {
-      const T v = w[j] * (y[j] - shift);
-      wy[j] = v;
-      z[l] += v;
-    });
-  } else {
-    for_lanes(nb, [&](int64_t j, int l) { z[l] += w[j] * y[j]; });
+    const T e0 = d0 * d0, e1 = d1 * d1, e2 = d2 * d2;
+    if (WITH_D) Da[j] = e0, Db[j] = e1, Dc[j] = e2;
+    const T l = j < nb && j != js ? -(s0 * e0 + s1 * e1 + s2 * e2) : static_cast<T>(NEG);
+    lb[j] = l;
+    bm = bm > l ? bm : l;
   }
-  return lane_sum(z);
+  return bm;
+}
+
+// One visited block of the leave-one-out pass in one pass over its centres: the weights w_j from logits lb and
+// running maximum mm and, per u in (w, w (y_a - sa), w (y_b - sb)) (the first NU), the sums of u, u D_d and,
+// with H, (u D_a) D_b (pairs PA/PB) join A[10 c + ...]: the terms and lanes of a weight sum, a weighted sum and
+// moments each (lane l adds centre l, then l + L); padded centres (lb = NEG) add exact zeros.
+template <class T, int NU, bool H>
+static inline void loo_block(const T* __restrict__ lb, const T* __restrict__ Da, const T* __restrict__ Db,
+                             const T* __restrict__ Dc, const T* __restrict__ ya, const T* __restrict__ yb, T sa,
+                             T sb, T mm, T* __restrict__ A) {
+  constexpr int KU = H ? 10 : 4, K = NU * KU;
+  alignas(64) T part[K * L / 2];
+  for (int i = 0; i < L / 2; ++i) {
+    // lanes 2i and 2i + 1 (centres j, j + L and o, o + L), joined: lane_sum's first round
+    const int j = 2 * i, jj = j + L, o = j + 1, oo = o + L;
+    auto put = [&](int k, T v, T vv, T u, T uu) { part[k * L / 2 + i] = (v + vv) + (u + uu); };
+    auto terms = [&](int base, T v, T vv, T u, T uu) {
+      const T a = v * Da[j], b = v * Db[j], c = v * Dc[j];
+      const T aa = vv * Da[jj], bb = vv * Db[jj], cc = vv * Dc[jj];
+      const T e = u * Da[o], f = u * Db[o], g = u * Dc[o];
+      const T ee = uu * Da[oo], ff = uu * Db[oo], gg = uu * Dc[oo];
+      put(base, v, vv, u, uu), put(base + 1, a, aa, e, ee), put(base + 2, b, bb, f, ff);
+      put(base + 3, c, cc, g, gg);
+      if (H) {
+        put(base + 4, a * Da[j], aa * Da[jj], e * Da[o], ee * Da[oo]);
+        put(base + 5, a * Db[j], aa * Db[jj], e * Db[o], ee * Db[oo]);
+        put(base + 6, a * Dc[j], aa * Dc[jj], e * Dc[o], ee * Dc[oo]);
+        put(base + 7, b * Db[j], bb * Db[jj], f * Db[o], ff * Db[oo]);
+        put(base + 8, b * Dc[j], bb * Dc[jj], f * Dc[o], ff * Dc[oo]);
+        put(base + 9, c * Dc[j], cc * Dc[jj], g * Dc[o], gg * Dc[oo]);
+      }
+    };
+    const T w = weight<T>(lb[j] - mm), ww = weight<T>(lb[jj] - mm);
+    const T x = weight<T>(lb[o] - mm), xx = weight<T>(lb[oo] - mm);
+    terms(0, w, ww, x, xx);
+    if (NU > 1) terms(KU, w * (ya[j] - sa), ww * (ya[jj] - sa), x * (ya[o] - sa), xx * (ya[oo] - sa));
+    if (NU > 2) terms(2 * KU, w * (yb[j] - sb), ww * (yb[jj] - sb), x * (yb[o] - sb), xx * (yb[oo] - sb));
+  }
+  alignas(64) T t[K];
+  lane_sums<T, K>(part, t);
+  for (int c = 0; c < NU; ++c)
+    for (int k = 0; k < KU; ++k) A[10 * c + k] += t[c * KU + k];
+}
+
+// One visited block of the prediction pass, likewise: per u in (w, w y_a, w y_b) (the first NU; w (y - 0) with
+// JAC), the sums of u and, with JAC, u Δ_d and (u Δ_d) Δ_d (Δ_d = q_d - x_jd) join A[7 c + ...]
+template <class T, int NU, bool JAC>
+static inline void predict_block(const T* __restrict__ lb, const T* __restrict__ x0, const T* __restrict__ x1,
+                                 const T* __restrict__ x2, T q0, T q1, T q2, const T* __restrict__ ya,
+                                 const T* __restrict__ yb, T mm, T* __restrict__ A) {
+  constexpr int KU = JAC ? 7 : 1, K = NU * KU;
+  alignas(64) T part[K * L / 2];
+  for (int i = 0; i < L / 2; ++i) {
+    const int j = 2 * i, jj = j + L, o = j + 1, oo = o + L;  // lanes 2i and 2i + 1, as in loo_block
+    auto put = [&](int k, T v, T vv, T u, T uu) { part[k * L / 2 + i] = (v + vv) + (u + uu); };
+    auto terms = [&](int base, T v, T vv, T u, T uu) {
+      put(base, v, vv, u, uu);
+      if (JAC) {
+        const T* xs[3] = {x0, x1, x2};
+        const T qs[3] = {q0, q1, q2};
+        for (int d = 0; d < 3; ++d) {
+          const T dj = qs[d] - xs[d][j], djj = qs[d] - xs[d][jj], dO = qs[d] - xs[d][o], dOO = qs[d] - xs[d][oo];
+          const T vd = v * dj, vvd = vv * djj, ud = u * dO, uud = uu * dOO;
+          put(base + 1 + d, vd, vvd, ud, uud);
+          put(base + 4 + d, vd * dj, vvd * djj, ud * dO, uud * dOO);
+        }
+      }
+    };
+    const T w = weight<T>(lb[j] - mm), ww = weight<T>(lb[jj] - mm);
+    const T x = weight<T>(lb[o] - mm), xx = weight<T>(lb[oo] - mm);
+    terms(0, w, ww, x, xx);
+    if (JAC) {
+      if (NU > 1) terms(KU, w * (ya[j] - T(0)), ww * (ya[jj] - T(0)), x * (ya[o] - T(0)), xx * (ya[oo] - T(0)));
+      if (NU > 2) terms(2 * KU, w * (yb[j] - T(0)), ww * (yb[jj] - T(0)), x * (yb[o] - T(0)), xx * (yb[oo] - T(0)));
+    } else {
+      if (NU > 1) terms(KU, w * ya[j], ww * ya[jj], x * ya[o], xx * ya[oo]);
+      if (NU > 2) terms(2 * KU, w * yb[j], ww * yb[jj], x * yb[o], xx * yb[oo]);
+    }
+  }
+  alignas(64) T t[K];
+  lane_sums<T, K>(part, t);
+  for (int c = 0; c < NU; ++c)
+    for (int k = 0; k < KU; ++k) A[7 * c + k] += t[c * KU + k];
+}
+
+// a block cut at nb < NB, padded to NB: x_d with q_d (Δ = 0), y with 0; the pointers are moved to the copies
+template <class T>
+static inline void pad_block(int64_t nb, T q0, T q1, T q2, const T*& x0, const T*& x1, const T*& x2, const T*& ya,
+                             const T*& yb, T (&buf)[5][NB]) {
+  const T qs[3] = {q0, q1, q2};
+  const T** src[5] = {&x0, &x1, &x2, &ya, &yb};
+  for (int r = 0; r < 5; ++r) {
+    for (int64_t j = 0; j < NB; ++j) buf[r][j] = j < nb ? (*src[r])[j] : r < 3 ? qs[r] : T(0);
+    *src[r] = buf[r];
+  }
 }
 
 // Prediction (with_jac = false) or prediction and first derivatives, for queries q [E, B, 3] in T:
@@ -320,7 +376,6 @@ void predict_impl(int64_t E, int64_t B, int64_t N, int64_t P, const T* q, const 
   const std::vector<float> boxes = block_boxes(E, N, xt, len, nbmax);
   const std::vector<float> gboxes = group_boxes(E, boxes, len, nbmax, ngmax);
   std::vector<int64_t> counts(stats != nullptr ? static_cast<size_t>(E * qblocks * NSTATS) : 0, 0);
-  const int nout = P == 1 ? 2 : 1;
   run_tasks(E * qblocks, nthreads, [&](int64_t task) {
     const int64_t e = task / qblocks, b0 = (task % qblocks) * QB, nq = std::min(QB, B - b0);
     const int64_t n = len[e], nblk = (n + NB - 1) / NB, ngrp = (nblk + GB - 1) / GB;
@@ -335,19 +390,30 @@ void predict_impl(int64_t E, int64_t B, int64_t N, int64_t P, const T* q, const 
     const float* gx = gboxes.data() + e * ngmax * 6;
     // per (query, p): A[0] Σw, A[1+d] ΣwΔ_d, A[4+d] ΣwD_d; per output (c = 7 + 7 o): A[c] Σwy,
     // A[c+1+d] ΣwyΔ_d, A[c+4+d] ΣwyD_d
-    T m[QB][2], acc[QB][2][21];
-    int64_t first[QB][2];
-    float qf[QB][3], sf[2][3];
-    bool gm[QB][2];
+    T m[2][QB], acc[QB][2][21];
+    int64_t first[2][QB];
+    // per query (padded to QB) in float; ub[p][i]: the bound of the current box, gm: whether the current group
+    // can reach (query, p), vis: whether (query, p) visits the current block
+    alignas(64) float qf[3][QB], ub[2][QB];
+    float sf[2][3];
+    bool act[QB], gm[2][QB], vis[2][QB];
     int64_t tests = 0;
-    alignas(64) T lb[NB], w[NB], wy[NB];
+    alignas(64) T lb[NB], pad[5][NB];
     for (int64_t p = 0; p < P; ++p)
       for (int d = 0; d < 3; ++d) sf[p][d] = static_cast<float>(se[p * 3 + d]);
-    for (int64_t i = 0; i < nq; ++i)
-      for (int d = 0; d < 3; ++d) qf[i][d] = static_cast<float>(q[(e * B + b0 + i) * 3 + d]);
-    auto bound = [&](const float* box, int64_t i, int64_t p) {
-      ++tests;
-      return box_bound(box, qf[i][0], qf[i][1], qf[i][2], sf[p][0], sf[p][1], sf[p][2]);
+    for (int64_t i = 0; i < QB; ++i) {
+      act[i] = i < nq;
+      for (int d = 0; d < 3; ++d) qf[d][i] = i < nq ? static_cast<float>(q[(e * B + b0 + i) * 3 + d]) : 0.0f;
+      for (int64_t p = 0; p < 2; ++p) {
+        m[p][i] = static_cast<T>(NEG), first[p][i] = -1;
+        for (int k = 0; k < 21; ++k) acc[i][p][k] = 0;
+      }
+    }
+    auto bounds = [&](const float* box) {  // box_bound for every query at once
+      const float bb[6] = {box[0], box[1], box[2], box[3], box[4], box[5]};
+      for (int64_t p = 0; p < P; ++p)
+        for (int64_t i = 0; i < QB; ++i)
+          ub[p][i] = box_bound(bb, qf[0][i], qf[1][i], qf[2][i], sf[p][0], sf[p][1], sf[p][2]);
     };
     auto visit = [&](int64_t i, int64_t p, int64_t k) {
       const int64_t j0 = k * NB, nb = std::min(NB, n - j0);
@@ -356,59 +422,68 @@ void predict_impl(int64_t E, int64_t B, int64_t N, int64_t P, const T* q, const 
       const T q0 = qi[0], q1 = qi[1], q2 = qi[2];
       const T* sp = se + p * 3;
       const T *bx0 = x0 + j0, *bx1 = x1 + j0, *bx2 = x2 + j0;
-      const T bm = block_logits<T>(bx0, bx1, bx2, nb, q0, q1, q2, sp[0], sp[1], sp[2], lb, nullptr, nullptr, nullptr);
+      const T* ya = y0 + (P == 1 ? 0 : p) * N + j0;
+      const T* yb = P == 1 ? ya + N : ya;
+      if (nb < NB) pad_block(nb, q0, q1, q2, bx0, bx1, bx2, ya, yb, pad);
+      const T bm = masked_logits<T, false>(bx0, bx1, bx2, nb, -1, q0, q1, q2, sp[0], sp[1], sp[2], lb, nullptr,
+                                           nullptr, nullptr);
       T* A = acc[i][p];
-      if (bm > m[i][p]) {
-        rescale(A, 21, m[i][p], bm);
-        m[i][p] = bm;
+      if (bm > m[p][i]) {
+        rescale(A, 21, m[p][i], bm);
+        m[p][i] = bm;
       }
-      A[0] += block_weights(lb, nb, m[i][p], w);
-      if (with_jac) delta_moments(w, bx0, bx1, bx2, q0, q1, q2, nb, A + 1);
-      for (int o = 0; o < nout; ++o) {
-        const T* yo = y0 + (P == 1 ? o : p) * N + j0;
-        T* C = A + 7 + 7 * o;
-        if (!with_jac) {
-          C[0] += weighted_sum(w, yo, T(0), nb, static_cast<T*>(nullptr));
-          continue;
-        }
-        C[0] += weighted_sum(w, yo, T(0), nb, wy);
-        delta_moments(wy, bx0, bx1, bx2, q0, q1, q2, nb, C + 1);
+      const T mm = m[p][i];
+      if (with_jac) {
+        if (P == 1) predict_block<T, 3, true>(lb, bx0, bx1, bx2, q0, q1, q2, ya, yb, mm, A);
+        else predict_block<T, 2, true>(lb, bx0, bx1, bx2, q0, q1, q2, ya, yb, mm, A);
+      } else {
+        if (P == 1) predict_block<T, 3, false>(lb, bx0, bx1, bx2, q0, q1, q2, ya, yb, mm, A);
+        else predict_block<T, 2, false>(lb, bx0, bx1, bx2, q0, q1, q2, ya, yb, mm, A);
       }
     };
     // first the block with the best bound (the first of equals); a group whose bound is no better than
     // the best so far holds no better block
-    for (int64_t i = 0; i < nq; ++i) {
-      for (int64_t p = 0; p < 2; ++p) {
-        m[i][p] = static_cast<T>(NEG), first[i][p] = -1;
-        for (int k = 0; k < 21; ++k) acc[i][p][k] = 0;
-        if (p >= P || nblk == 0) continue;
+    for (int64_t i = 0; i < nq; ++i)
+      for (int64_t p = 0; p < P && nblk > 0; ++p) {
+        auto bound = [&](const float* box) {
+          ++tests;
+          return box_bound(box, qf[0][i], qf[1][i], qf[2][i], sf[p][0], sf[p][1], sf[p][2]);
+        };
         float best = NEG;
         for (int64_t g = 0; g < ngrp; ++g) {
-          if (!(bound(gx + g * 6, i, p) > best)) continue;
+          if (!(bound(gx + g * 6) > best)) continue;
           for (int64_t k = g * GB; k < std::min(nblk, (g + 1) * GB); ++k) {
-            const float ub = bound(bx + k * 6, i, p);
-            if (ub > best) best = ub, first[i][p] = k;
+            const float u = bound(bx + k * 6);
+            if (u > best) best = u, first[p][i] = k;
           }
         }
         if (cnt != nullptr) cnt[0] += 1;
-        if (first[i][p] >= 0) visit(i, p, first[i][p]);
+        if (first[p][i] >= 0) visit(i, p, first[p][i]);
       }
-    }
     for (int64_t g = 0; g < ngrp; ++g) {
+      bounds(gx + g * 6);
+      tests += nq * P;
       bool any = false;
-      for (int64_t i = 0; i < nq; ++i)
-        for (int64_t p = 0; p < P; ++p) {
-          gm[i][p] = reaches(bound(gx + g * 6, i, p), m[i][p]);
-          any |= gm[i][p];
+      for (int64_t p = 0; p < P; ++p)
+        for (int64_t i = 0; i < QB; ++i) {
+          gm[p][i] = act[i] && reaches(ub[p][i], m[p][i]);
+          any |= gm[p][i];
         }
       if (!any) continue;
       for (int64_t k = g * GB; k < std::min(nblk, (g + 1) * GB); ++k) {
-        for (int64_t i = 0; i < nq; ++i) {
-          for (int64_t p = 0; p < P; ++p) {
-            if (!gm[i][p] || k == first[i][p] || !reaches(bound(bx + k * 6, i, p), m[i][p])) continue;
-            visit(i, p, k);
+        bounds(bx + k * 6);
+        bool hit = false;
+        for (int64_t p = 0; p < P; ++p)
+          for (int64_t i = 0; i < QB; ++i) {
+            const bool tested = gm[p][i] && k != first[p][i];
+            tests += tested;
+            vis[p][i] = tested && reaches(ub[p][i], m[p][i]);
+            hit |= vis[p][i];
           }
-        }
+        if (!hit) continue;
+        for (int64_t i = 0; i < nq; ++i)
+          for (int64_t p = 0; p < P; ++p)
+            if (vis[p][i]) visit(i, p, k);
       }
     }
     if (cnt != nullptr) {  // the exact floor: pairs whose final weight is not zero
@@ -418,13 +493,13 @@ void predict_impl(int64_t E, int64_t B, int64_t N, int64_t P, const T* q, const 
         for (int64_t p = 0; p < P; ++p) {
           const T* sp = se + p * 3;
           for (int64_t k = 0; k < nblk; ++k) {
-            if (!reaches(box_bound(bx + k * 6, qf[i][0], qf[i][1], qf[i][2], sf[p][0], sf[p][1], sf[p][2]), m[i][p]))
+            if (!reaches(box_bound(bx + k * 6, qf[0][i], qf[1][i], qf[2][i], sf[p][0], sf[p][1], sf[p][2]), m[p][i]))
               continue;
             const int64_t j0 = k * NB, nb = std::min(NB, n - j0);
             block_logits<T>(x0 + j0, x1 + j0, x2 + j0, nb, qi[0], qi[1], qi[2], sp[0], sp[1], sp[2], lb, nullptr,
                             nullptr, nullptr);
             int64_t c = 0;
-            for (int64_t j = 0; j < nb; ++j) c += !(lb[j] - m[i][p] < static_cast<T>(CUT));
+            for (int64_t j = 0; j < nb; ++j) c += !(lb[j] - m[p][i] < static_cast<T>(CUT));
             cnt[seen[(i * 2 + p) * nblk + k] ? 2 : 4] += c;
           }
         }
@@ -494,26 +569,36 @@ void loo_impl(int64_t E, int64_t M, int64_t N, int64_t P, const int64_t* qidx, c
     const float* gx = gboxes.data() + e * ngmax * 6;
     // per (row, p): m; A[0] Σw, A[1+d] ΣwD_d, A[4+k] ΣwD_aD_b, per output o (b = 10 + 10 o):
     // A[b] Σwy, A[b+1+d] ΣwyD_d, A[b+4+k] ΣwyD_aD_b   (y shifted by the query row's y)
-    T m[QB][2], acc[QB][2][30];
-    for (int64_t i = 0; i < nq; ++i)
+    T m[2][QB], acc[QB][2][30];
+    for (int64_t i = 0; i < QB; ++i)
       for (int p = 0; p < 2; ++p) {
-        m[i][p] = static_cast<T>(NEG);
+        m[p][i] = static_cast<T>(NEG);
         for (int k = 0; k < 30; ++k) acc[i][p][k] = 0;
       }
-    alignas(64) T lb[NB], w[NB], D[3][NB], wy[NB];
-    const int nout = P == 1 ? 2 : 1;
-    float qf[QB][3], sf[2][3];
-    bool gm[QB][2];
-    int64_t tests = 0;
+    alignas(64) T lb[NB], D[3][NB], pad[5][NB];
+    // per row (padded to QB): the query in float, its own block (-1: an unused row), whether (row, p) is
+    // computed; gm: whether the current group can reach (row, p), vis: whether (row, p) visits the current block
+    alignas(64) float qf[3][QB], ub[2][QB];
+    float sf[2][3];
+    int64_t own[QB];
+    bool ok[2][QB], gm[2][QB], vis[2][QB];
+    int64_t tests = 0, nok = 0;
+    auto wanted = [&](int64_t p) { return active == nullptr || active[e * P + p] != 0; };
     for (int64_t p = 0; p < P; ++p)
       for (int d = 0; d < 3; ++d) sf[p][d] = static_cast<float>(se[p * 3 + d]);
-    for (int64_t i = 0; i < nq; ++i) {
-      const int64_t self = qidx[e * M + r0 + i];
-      for (int d = 0; d < 3; ++d) qf[i][d] = self < 0 || self >= n ? 0.0f : static_cast<float>(x0[d * N + self]);
+    for (int64_t i = 0; i < QB; ++i) {
+      const int64_t self = i < nq ? qidx[e * M + r0 + i] : -1;
+      const bool valid = self >= 0 && self < n;
+      own[i] = valid ? self / NB : -1;
+      for (int d = 0; d < 3; ++d) qf[d][i] = valid ? static_cast<float>(x0[d * N + self]) : 0.0f;
+      for (int p = 0; p < 2; ++p) ok[p][i] = valid && p < P && wanted(p), nok += ok[p][i];
     }
-    auto bound = [&](const float* box, int64_t i, int64_t p) {
-      ++tests;
-      return box_bound(box, qf[i][0], qf[i][1], qf[i][2], sf[p][0], sf[p][1], sf[p][2]);
+    // ub[p][i]: the bound of one box for every row (box_bound, all rows at once)
+    auto bounds = [&](const float* box) {
+      const float b[6] = {box[0], box[1], box[2], box[3], box[4], box[5]};
+      for (int64_t p = 0; p < P; ++p)
+        for (int64_t i = 0; i < QB; ++i)
+          ub[p][i] = box_bound(b, qf[0][i], qf[1][i], qf[2][i], sf[p][0], sf[p][1], sf[p][2]);
     };
     auto visit = [&](int64_t i, int64_t p, int64_t self, int64_t k) {
       const int64_t j0 = k * NB, nb = std::min(NB, n - j0);
@@ -521,29 +606,28 @@ void loo_impl(int64_t E, int64_t M, int64_t N, int64_t P, const int64_t* qidx, c
       const T *bx0 = x0 + j0, *bx1 = x1 + j0, *bx2 = x2 + j0;
       const T q0 = x0[self], q1 = x1[self], q2 = x2[self];
       const T* sp = se + p * 3;
-      T bm = block_logits<T>(bx0, bx1, bx2, nb, q0, q1, q2, sp[0], sp[1], sp[2], lb, D[0], D[1], D[2]);
-      if (self >= j0 && self < j0 + nb) {
-        lb[self - j0] = static_cast<T>(NEG);
-        bm = static_cast<T>(NEG);
-#pragma omp simd reduction(max : bm)
-        for (int64_t j = 0; j < nb; ++j) bm = bm > lb[j] ? bm : lb[j];
-      }
+      const int64_t ca = P == 1 ? 0 : p;  // the output column(s): ca, and 1 when P = 1
+      const T* ya = y0 + ca * N + j0;
+      const T* yb = P == 1 ? ya + N : ya;
+      const T sa = y0[ca * N + self], sb = P == 1 ? y0[N + self] : sa;
+      if (nb < NB) pad_block(nb, q0, q1, q2, bx0, bx1, bx2, ya, yb, pad);
+      const T bm = masked_logits<T, true>(bx0, bx1, bx2, nb, self - j0, q0, q1, q2, sp[0], sp[1], sp[2], lb, D[0],
+                                          D[1], D[2]);
       if (bm <= static_cast<T>(0.5f * NEG)) return;  // only the masked self row in this block
       T* A = acc[i][p];
-      if (bm > m[i][p]) {
-        rescale(A, 30, m[i][p], bm);
-        m[i][p] = bm;
+      if (bm > m[p][i]) {
+        rescale(A, 30, m[p][i], bm);
+        m[p][i] = bm;
       }
-      A[0] += block_weights(lb, nb, m[i][p], w);
-      moments(w, D[0], D[1], D[2], nb, want_h, A + 1);
-      for (int o = 0; o < nout; ++o) {
-        const int64_t oc = P == 1 ? o : p;  // the output column
-        T* Bo = A + 10 + 10 * o;
-        Bo[0] += weighted_sum(w, y0 + oc * N + j0, y0[oc * N + self], nb, wy);
-        moments(wy, D[0], D[1], D[2], nb, want_h, Bo + 1);
+      const T mm = m[p][i];
+      if (want_h) {
+        if (P == 1) loo_block<T, 3, true>(lb, D[0], D[1], D[2], ya, yb, sa, sb, mm, A);
+        else loo_block<T, 2, true>(lb, D[0], D[1], D[2], ya, yb, sa, sb, mm, A);
+      } else {
+        if (P == 1) loo_block<T, 3, false>(lb, D[0], D[1], D[2], ya, yb, sa, sb, mm, A);
+        else loo_block<T, 2, false>(lb, D[0], D[1], D[2], ya, yb, sa, sb, mm, A);
       }
     };
-    auto wanted = [&](int64_t p) { return active == nullptr || active[e * P + p] != 0; };
     // first the row's own block (its box holds the query, so its bound is the best), then the rest
     for (int64_t i = 0; i < nq; ++i) {
       const int64_t self = qidx[e * M + r0 + i];
@@ -555,24 +639,29 @@ void loo_impl(int64_t E, int64_t M, int64_t N, int64_t P, const int64_t* qidx, c
         }
     }
     for (int64_t g = 0; g < ngrp; ++g) {
+      bounds(gx + g * 6);
+      tests += nok;
       bool any = false;
-      for (int64_t i = 0; i < nq; ++i) {
-        const int64_t self = qidx[e * M + r0 + i];
-        for (int64_t p = 0; p < P; ++p) {
-          gm[i][p] = self >= 0 && self < n && wanted(p) && reaches(bound(gx + g * 6, i, p), m[i][p]);
-          any |= gm[i][p];
+      for (int64_t p = 0; p < P; ++p)
+        for (int64_t i = 0; i < QB; ++i) {
+          gm[p][i] = ok[p][i] && reaches(ub[p][i], m[p][i]);
+          any |= gm[p][i];
         }
-      }
       if (!any) continue;
       for (int64_t k = g * GB; k < std::min(nblk, (g + 1) * GB); ++k) {
-        for (int64_t i = 0; i < nq; ++i) {
-          const int64_t self = qidx[e * M + r0 + i];
-          if (self < 0 || self >= n || k == self / NB) continue;
-          for (int64_t p = 0; p < P; ++p) {
-            if (!gm[i][p] || !reaches(bound(bx + k * 6, i, p), m[i][p])) continue;
-            visit(i, p, self, k);
+        bounds(bx + k * 6);
+        bool hit = false;
+        for (int64_t p = 0; p < P; ++p)
+          for (int64_t i = 0; i < QB; ++i) {
+            const bool tested = gm[p][i] && k != own[i];
+            tests += tested;
+            vis[p][i] = tested && reaches(ub[p][i], m[p][i]);
+            hit |= vis[p][i];
           }
-        }
+        if (!hit) continue;
+        for (int64_t i = 0; i < nq; ++i)
+          for (int64_t p = 0; p < P; ++p)
+            if (vis[p][i]) visit(i, p, qidx[e * M + r0 + i], k);
       }
     }
     if (cnt != nullptr) {  // the exact floor: pairs whose final weight is not zero (the self row excluded)
@@ -584,13 +673,13 @@ void loo_impl(int64_t E, int64_t M, int64_t N, int64_t P, const int64_t* qidx, c
           if (!wanted(p)) continue;
           const T* sp = se + p * 3;
           for (int64_t k = 0; k < nblk; ++k) {
-            if (!reaches(box_bound(bx + k * 6, qf[i][0], qf[i][1], qf[i][2], sf[p][0], sf[p][1], sf[p][2]), m[i][p]))
+            if (!reaches(box_bound(bx + k * 6, qf[0][i], qf[1][i], qf[2][i], sf[p][0], sf[p][1], sf[p][2]), m[p][i]))
               continue;
             const int64_t j0 = k * NB, nb = std::min(NB, n - j0);
             block_logits<T>(x0 + j0, x1 + j0, x2 + j0, nb, x0[self], x1[self], x2[self], sp[0], sp[1], sp[2], lb,
                             nullptr, nullptr, nullptr);
             int64_t c = 0;
-            for (int64_t j = 0; j < nb; ++j) c += j0 + j != self && !(lb[j] - m[i][p] < static_cast<T>(CUT));
+            for (int64_t j = 0; j < nb; ++j) c += j0 + j != self && !(lb[j] - m[p][i] < static_cast<T>(CUT));
             cnt[seen[(i * 2 + p) * nblk + k] ? 2 : 4] += c;
           }
         }
