@@ -363,6 +363,46 @@ static inline void pad_block(int64_t nb, T q0, T q1, T q2, const T*& x0, const T
   }
 }
 
+// The walk of a task's (query, group) pairs over an experiment's groups and blocks, after each pair's first block:
+// a group's box is tested for the live pairs (nlive of them, counted as tests), then, where some pair can reach it,
+// each of its blocks for those pairs (but not a pair's first block, first(p, i)); a pair whose block bound reaches
+// its running maximum m visits the block: visit(i, p, k), queries in order, then groups. bounds(box) fills ub with
+// every pair's bound of a box. Returns the box tests.
+template <class T, class Bounds, class First, class Visit>
+static inline int64_t walk_blocks(int64_t ngrp, int64_t nblk, int64_t P, int64_t nq, const float* gx, const float* bx,
+                                  const bool (&live)[2][QB], int64_t nlive, const float (&ub)[2][QB],
+                                  const T (&m)[2][QB], Bounds&& bounds, First&& first, Visit&& visit) {
+  bool gm[2][QB], vis[2][QB];
+  int64_t tests = 0;
+  for (int64_t g = 0; g < ngrp; ++g) {
+    bounds(gx + g * 6);
+    tests += nlive;
+    bool any = false;
+    for (int64_t p = 0; p < P; ++p)
+      for (int64_t i = 0; i < QB; ++i) {
+        gm[p][i] = live[p][i] && reaches(ub[p][i], m[p][i]);
+        any |= gm[p][i];
+      }
+    if (!any) continue;
+    for (int64_t k = g * GB; k < std::min(nblk, (g + 1) * GB); ++k) {
+      bounds(bx + k * 6);
+      bool hit = false;
+      for (int64_t p = 0; p < P; ++p)
+        for (int64_t i = 0; i < QB; ++i) {
+          const bool tested = gm[p][i] && k != first(p, i);
+          tests += tested;
+          vis[p][i] = tested && reaches(ub[p][i], m[p][i]);
+          hit |= vis[p][i];
+        }
+      if (!hit) continue;
+      for (int64_t i = 0; i < nq; ++i)
+        for (int64_t p = 0; p < P; ++p)
+          if (vis[p][i]) visit(i, p, k);
+    }
+  }
+  return tests;
+}
+
 // Prediction (with_jac = false) or prediction and first derivatives, for queries q [E, B, 3] in T:
 // out [E, B, 2], dq [E, B, 2, 3] = d out_o / d q_d and dls [E, B, 2, 3] = d out_o / d log s_d (for
 // P = 2, output o's derivative in its own s[o]). With Δ_d = q_d - x_jd and D_d = Δ_d²:
@@ -392,11 +432,10 @@ void predict_impl(int64_t E, int64_t B, int64_t N, int64_t P, const T* q, const 
     // A[c+1+d] ΣwyΔ_d, A[c+4+d] ΣwyD_d
     T m[2][QB], acc[QB][2][21];
     int64_t first[2][QB];
-    // per query (padded to QB) in float; ub[p][i]: the bound of the current box, gm: whether the current group
-    // can reach (query, p), vis: whether (query, p) visits the current block
+    // per query (padded to QB) in float; ub[p][i]: the bound of the current box for (query, p)
     alignas(64) float qf[3][QB], ub[2][QB];
     float sf[2][3];
-    bool act[QB], gm[2][QB], vis[2][QB];
+    bool act[QB];
     int64_t tests = 0;
     alignas(64) T lb[NB], pad[5][NB];
     for (int64_t p = 0; p < P; ++p)
@@ -460,32 +499,11 @@ void predict_impl(int64_t E, int64_t B, int64_t N, int64_t P, const T* q, const 
         if (cnt != nullptr) cnt[0] += 1;
         if (first[p][i] >= 0) visit(i, p, first[p][i]);
       }
-    for (int64_t g = 0; g < ngrp; ++g) {
-      bounds(gx + g * 6);
-      tests += nq * P;
-      bool any = false;
-      for (int64_t p = 0; p < P; ++p)
-        for (int64_t i = 0; i < QB; ++i) {
-          gm[p][i] = act[i] && reaches(ub[p][i], m[p][i]);
-          any |= gm[p][i];
-        }
-      if (!any) continue;
-      for (int64_t k = g * GB; k < std::min(nblk, (g + 1) * GB); ++k) {
-        bounds(bx + k * 6);
-        bool hit = false;
-        for (int64_t p = 0; p < P; ++p)
-          for (int64_t i = 0; i < QB; ++i) {
-            const bool tested = gm[p][i] && k != first[p][i];
-            tests += tested;
-            vis[p][i] = tested && reaches(ub[p][i], m[p][i]);
-            hit |= vis[p][i];
-          }
-        if (!hit) continue;
-        for (int64_t i = 0; i < nq; ++i)
-          for (int64_t p = 0; p < P; ++p)
-            if (vis[p][i]) visit(i, p, k);
-      }
-    }
+    bool live[2][QB];
+    for (int64_t p = 0; p < 2; ++p)
+      for (int64_t i = 0; i < QB; ++i) live[p][i] = act[i];
+    tests += walk_blocks(ngrp, nblk, P, nq, gx, bx, live, nq * P, ub, m, bounds,
+                         [&](int64_t p, int64_t i) { return first[p][i]; }, visit);
     if (cnt != nullptr) {  // the exact floor: pairs whose final weight is not zero
       cnt[3] += tests;
       for (int64_t i = 0; i < nq; ++i) {
@@ -581,7 +599,7 @@ void loo_impl(int64_t E, int64_t M, int64_t N, int64_t P, const int64_t* qidx, c
     alignas(64) float qf[3][QB], ub[2][QB];
     float sf[2][3];
     int64_t own[QB];
-    bool ok[2][QB], gm[2][QB], vis[2][QB];
+    bool ok[2][QB];
     int64_t tests = 0, nok = 0;
     auto wanted = [&](int64_t p) { return active == nullptr || active[e * P + p] != 0; };
     for (int64_t p = 0; p < P; ++p)
@@ -638,32 +656,8 @@ void loo_impl(int64_t E, int64_t M, int64_t N, int64_t P, const int64_t* qidx, c
           visit(i, p, self, self / NB);
         }
     }
-    for (int64_t g = 0; g < ngrp; ++g) {
-      bounds(gx + g * 6);
-      tests += nok;
-      bool any = false;
-      for (int64_t p = 0; p < P; ++p)
-        for (int64_t i = 0; i < QB; ++i) {
-          gm[p][i] = ok[p][i] && reaches(ub[p][i], m[p][i]);
-          any |= gm[p][i];
-        }
-      if (!any) continue;
-      for (int64_t k = g * GB; k < std::min(nblk, (g + 1) * GB); ++k) {
-        bounds(bx + k * 6);
-        bool hit = false;
-        for (int64_t p = 0; p < P; ++p)
-          for (int64_t i = 0; i < QB; ++i) {
-            const bool tested = gm[p][i] && k != own[i];
-            tests += tested;
-            vis[p][i] = tested && reaches(ub[p][i], m[p][i]);
-            hit |= vis[p][i];
-          }
-        if (!hit) continue;
-        for (int64_t i = 0; i < nq; ++i)
-          for (int64_t p = 0; p < P; ++p)
-            if (vis[p][i]) visit(i, p, qidx[e * M + r0 + i], k);
-      }
-    }
+    tests += walk_blocks(ngrp, nblk, P, nq, gx, bx, ok, nok, ub, m, bounds, [&](int64_t, int64_t i) { return own[i]; },
+                         [&](int64_t i, int64_t p, int64_t k) { visit(i, p, qidx[e * M + r0 + i], k); });
     if (cnt != nullptr) {  // the exact floor: pairs whose final weight is not zero (the self row excluded)
       cnt[3] += tests;
       for (int64_t i = 0; i < nq; ++i) {
