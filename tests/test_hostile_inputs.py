@@ -204,6 +204,7 @@ def test_train_out_over_an_earlier_policy_with_the_disk_full_keeps_it(trained, t
     load_policy(d)
 
 
+@pytest.mark.slow  # a whole reproduce twice: ~16 s (CI runs it; the train twin below stays in the default run)
 def test_reproduce_out_over_earlier_results_with_the_disk_full_keeps_them(tmp_path):
     # the old summary.json must not be replaced by a truncated file
     out = tmp_path / "out"

@@ -189,7 +189,8 @@ def _ulp_robust(backend: str, per_output: bool) -> None:
                                        msg=f"seed {seed}, trial {trial}: Σ⁻¹ moved by more than {ULP_RTOL}")
 
 
-@pytest.mark.parametrize("backend", COMPILED)
+# numba (the native build's bits, ~36 s) is slow and run by CI; native stays in the default run
+@pytest.mark.parametrize("backend", ["native", pytest.param("numba", marks=pytest.mark.slow)])
 @pytest.mark.parametrize("per_output", [False, True])
 def test_a_one_ulp_change_of_the_demonstrations_barely_moves_the_fit(backend: str, per_output: bool) -> None:
     _ulp_robust(backend, per_output)

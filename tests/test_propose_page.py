@@ -72,6 +72,7 @@ def advice_records(path: Path) -> list[dict]:
     return [r for r in lines if "end" not in r]
 
 
+@pytest.mark.slow  # two sessions in the page: ~23 s (CI's page step runs it)
 def test_a_proposal_is_accepted_by_one_enter_and_equals_composing_it_by_hand(browser, tmp_path):
     # session A: the page proposes; run 1 is accepted with Enter, run 2's segment is dragged anew, then Enter
     teach = TeachProcess(*ARGS, "--propose", "path", "--out", str(tmp_path / "a"), cwd=tmp_path)

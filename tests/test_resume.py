@@ -201,7 +201,8 @@ CLI_SMALL = ["--demos", "3", "--test-goals", "5", "--eval-every", "2", "--regres
              "--quiet", "--no-path-figures", "--no-tensorboard"]
 
 
-@pytest.mark.parametrize("command", ["reproduce", "train"])
+# `reproduce` (four variants, ~25 s) is slow and run by CI; `train` stays in the default run
+@pytest.mark.parametrize("command", [pytest.param("reproduce", marks=pytest.mark.slow), "train"])
 def test_cli_resume_writes_the_same_summary(tmp_path, monkeypatch, capsys, command):
     import importlib
 

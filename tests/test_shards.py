@@ -96,6 +96,7 @@ def test_shards_cover_every_seed_once_in_order():
         shard_seeds([0, 1], 2, 2)
 
 
+@pytest.mark.slow  # three threaded protocol runs: ~18 s (CI runs it)
 def test_merged_threads_equal_one_batch_even_when_a_shard_stops_early():
     # rank 0 holds seed 1 (plateau after 2 runs: 4 evaluations), rank 1 seed 0 (7 runs: 9 evaluations)
     cfg = TrainConfig(seeds=[1, 0], **PLATEAU)

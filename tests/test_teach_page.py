@@ -62,6 +62,7 @@ def smooth_rotational_inc(action: list[list[float]], start: int, stop: int) -> l
     return [[a[0], max(-1.5, min(1.5, a[1] + amount))] for a in action[start:stop]]
 
 
+@pytest.mark.slow  # a whole teaching session in the page: ~23 s (CI's page step runs it)
 def test_a_person_teaches_through_the_page(browser, tmp_path):
     out = tmp_path / "out"
     teach = TeachProcess("--variant", "fb", "--seed", "3", "--human-demos", "1", *SMALL, "--out", str(out),
@@ -238,6 +239,7 @@ def test_a_person_teaches_through_the_page(browser, tmp_path):
     assert torch.equal(a["log_s"], b["log_s"])
 
 
+@pytest.mark.slow  # trains a run, then steps through it in the page: ~16 s (CI's page step runs it)
 def test_review_steps_through_a_finished_run(browser, tmp_path):
     import subprocess
     import sys
