@@ -197,3 +197,29 @@ def test_counting_is_off_outside_a_count_block() -> None:
     with counters.count_pairs() as c:
         assert counters.counting()
     assert not counters.counting() and c["loo"].calls == 0
+
+
+@pytest.mark.parametrize("groups", [1, 2])
+@pytest.mark.parametrize("widen", [1.0, 0.3])
+def test_the_native_leave_one_out_pass_computes_half_blocks_with_the_bits_of_whole_ones(groups: int, widen: float,
+                                                                                        demo0) -> None:
+    """The C++ pass tests both halves of each block it visits and computes only a half that can hold a non-zero
+    weight; numba computes whole blocks. Fewer pairs, and the same bits of every output (float32 and float64)."""
+    obs, act = demo0
+    n = obs.shape[0]
+    s = (S_DEMO * widen).repeat(groups, 1)[None] * torch.tensor([1.0, 1.3])[:groups, None]
+    rows = torch.arange(0, n, 3)[None]
+    for dtype in (torch.float32, torch.float64):
+        lay = spatial_layout(obs[None], act[None] - act.mean(0), torch.tensor([n]), layout_key(s), dtype)
+        sq = lay.rank.gather(1, rows)
+        got, visited = {}, {}
+        for name in COMPILED:
+            kern = backends.get(name)  # type: ignore[arg-type]
+            with counters.count_pairs() as c:
+                terms = kern.loo(sq, lay.xt, lay.yt, torch.tensor([n]), s.to(dtype), hessian=True)
+                sums = kern.loss_sums(sq, lay.xt, lay.yt, torch.tensor([n]), s.to(dtype))
+            got[name], visited[name] = [*terms, sums], c["loo"].visited
+            assert c["loo"].missed == 0
+        assert visited["native"] < 0.9 * visited["numba"], visited  # halves were left out
+        for a, b in zip(got["native"], got["numba"]):
+            assert a.dtype == b.dtype and torch.equal(a, b) and torch.equal(a.signbit(), b.signbit())

@@ -33,6 +33,9 @@
 // that test is skipped whole (each of its blocks' bounds is no larger, and the running maximum does
 // not move while nothing is visited). Callers order the centres in a k-d order (kd_order below,
 // layout.py), so the boxes are small in every input.
+// The leave-one-out pass also tests the two halves of a block it visits (centres [0, L) and [L, NB), the k-d
+// order's last split) and computes only a half that reaches, the same bits (loo_block): the prediction pass does
+// not (its per-centre work is too small to pay for the test).
 //
 // Counters (stats, optional): per call, [0] (query, group) pairs, [1] visited centre pairs, [2] pairs
 // whose final weight is non-zero (the exact-pruning floor), [3] box tests, [4] pairs whose final weight
@@ -171,21 +174,39 @@ static inline void rescale(T* A, int na, T m_old, T bm) {
   for (int k = 0; k < na; ++k) A[k] *= f;
 }
 
-// per-block bounding boxes: out[(e * nbmax + k) * 6 + 2d + {0, 1}] = min, max of input d (in float)
+// per-block bounding boxes: out[(e * nbmax + k) * 6 + 2d + {0, 1}] = min, max of input d (in float); and, where
+// halves is given, in (*halves)[(e * nbmax + k) * 12 + 6 h + ...] the boxes of the block's halves h = 0 (centres
+// [0, L)) and 1 ([L, nb); a block of nb <= L centres has none: its entry repeats half 0's), the block's box their union
 template <class T>
-static std::vector<float> block_boxes(int64_t E, int64_t N, const T* xt, const int64_t* len, int64_t nbmax) {
+static std::vector<float> block_boxes(int64_t E, int64_t N, const T* xt, const int64_t* len, int64_t nbmax,
+                                      std::vector<float>* halves) {
   std::vector<float> out(static_cast<size_t>(E * nbmax * 6), 0.0f);
+  std::vector<float> none(12);
+  if (halves != nullptr) halves->assign(static_cast<size_t>(E * nbmax * 12), 0.0f);
   for (int64_t e = 0; e < E; ++e) {
     const int64_t n = len[e];
     for (int64_t k = 0; k * NB < n; ++k) {
-      const int64_t j0 = k * NB, j1 = std::min(n, j0 + NB);
+      const int64_t j0 = k * NB, j1 = std::min(n, j0 + NB), jm = std::min(j1, j0 + L);
       float* box = out.data() + (e * nbmax + k) * 6;
+      float* hb = halves != nullptr ? halves->data() + (e * nbmax + k) * 12 : none.data();
       for (int d = 0; d < 3; ++d) {
         const T* xd = xt + (e * 3 + d) * N;
         float lo = static_cast<float>(xd[j0]), hi = lo;
-        for (int64_t j = j0 + 1; j < j1; ++j) {
+        for (int64_t j = j0 + 1; j < jm; ++j) {
           const float v = static_cast<float>(xd[j]);
           lo = std::min(lo, v), hi = std::max(hi, v);
+        }
+        hb[2 * d] = lo, hb[2 * d + 1] = hi;
+        if (jm < j1) {
+          float lo1 = static_cast<float>(xd[jm]), hi1 = lo1;
+          for (int64_t j = jm + 1; j < j1; ++j) {
+            const float v = static_cast<float>(xd[j]);
+            lo1 = std::min(lo1, v), hi1 = std::max(hi1, v);
+          }
+          lo = std::min(lo, lo1), hi = std::max(hi, hi1);
+          hb[6 + 2 * d] = lo1, hb[6 + 2 * d + 1] = hi1;
+        } else {
+          hb[6 + 2 * d] = hb[2 * d], hb[6 + 2 * d + 1] = hb[2 * d + 1];
         }
         box[2 * d] = lo, box[2 * d + 1] = hi;
       }
@@ -229,6 +250,19 @@ static inline bool reaches(float ub, T m) {
   return !(ub - static_cast<float>(m) < CUT - MARGIN);
 }
 
+// Which part of a visited block a (query, p) pair computes, from the boxes of its halves (hb, block_boxes) at the
+// running maximum m: -1 the whole block, 0 or 1 that half only (the other's weights are exact zeros), 2 neither
+// (the block's box reached, neither half's does). A block of nb <= L centres has half 0 only. Adds the box tests.
+template <class T>
+static inline int half_test(const float* hb, int64_t nb, float q0, float q1, float q2, const float* sf, T m,
+                            int64_t& tests) {
+  const bool r0 = reaches(box_bound(hb, q0, q1, q2, sf[0], sf[1], sf[2]), m);
+  if (nb <= L) return ++tests, r0 ? 0 : 2;
+  const bool r1 = reaches(box_bound(hb + 6, q0, q1, q2, sf[0], sf[1], sf[2]), m);
+  tests += 2;
+  return r0 && r1 ? -1 : r0 ? 0 : r1 ? 1 : 2;
+}
+
 constexpr int PA[6] = {0, 0, 0, 1, 1, 2};  // input pairs (a, b), a <= b, of the 3x3 Hessian
 constexpr int PB[6] = {0, 1, 2, 1, 2, 2};
 
@@ -249,15 +283,15 @@ static inline void lane_sums(const T* __restrict__ b, T* __restrict__ t) {
   for (int k = 0; k < K; ++k) t[k] = T(0) + (d[2 * k] + d[2 * k + 1]);
 }
 
-// logits of one query against a block of NB centres (x padded past nb) into lb, with NEG for j >= nb and
-// j == js (the masked self row), and D_d into D when given; the block maximum (NEG when all are masked)
-template <class T, bool WITH_D>
+// logits of one query against W centres (NB: a block, L: a half; x padded past nb) into lb, with NEG for j >= nb
+// and j == js (the masked self row), and D_d into D when given; their maximum (NEG when all are masked)
+template <class T, bool WITH_D, int W = NB>
 static inline T masked_logits(const T* __restrict__ x0, const T* __restrict__ x1, const T* __restrict__ x2,
                               int64_t nb, int64_t js, T q0, T q1, T q2, T s0, T s1, T s2, T* __restrict__ lb,
                               T* __restrict__ Da, T* __restrict__ Db, T* __restrict__ Dc) {
   T bm = static_cast<T>(NEG);
 #pragma omp simd reduction(max : bm)
-  for (int64_t j = 0; j < NB; ++j) {
+  for (int64_t j = 0; j < W; ++j) {
     const T d0 = q0 - x0[j], d1 = q1 - x1[j], d2 = q2 - x2[j];
     const T e0 = d0 * d0, e1 = d1 * d1, e2 = d2 * d2;
     if (WITH_D) Da[j] = e0, Db[j] = e1, Dc[j] = e2;
@@ -271,22 +305,27 @@ static inline T masked_logits(const T* __restrict__ x0, const T* __restrict__ x1
 // One visited block of the leave-one-out pass in one pass over its centres: the weights w_j from logits lb and
 // running maximum mm and, per u in (w, w (y_a - sa), w (y_b - sb)) (the first NU), the sums of u, u D_d and,
 // with H, (u D_a) D_b (pairs PA/PB) join A[10 c + ...]: the terms and lanes of a weight sum, a weighted sum and
-// moments each (lane l adds centre l, then l + L); padded centres (lb = NEG) add exact zeros.
-template <class T, int NU, bool H>
+// moments each (lane l adds centre l, then l + L); padded centres (lb = NEG) add exact zeros. W = L: one half of a
+// block whose other half holds only zero weights (the half test); lane l adds that half's centre l alone. The other
+// half's terms are exact zeros, so each lane differs from the whole block's at most in the sign of a zero, and
+// lane_sums' final 0 + (tree) gives the same bits (a tree's nonzero partial sums do not depend on zero signs).
+template <class T, int NU, bool H, int W = NB>
 static inline void loo_block(const T* __restrict__ lb, const T* __restrict__ Da, const T* __restrict__ Db,
                              const T* __restrict__ Dc, const T* __restrict__ ya, const T* __restrict__ yb, T sa,
                              T sb, T mm, T* __restrict__ A) {
+  static_assert(W == NB || W == L, "a whole block or one half");
+  constexpr bool FULL = W == NB;
   constexpr int KU = H ? 10 : 4, K = NU * KU;
   alignas(64) T part[K * L / 2];
   for (int i = 0; i < L / 2; ++i) {
-    // lanes 2i and 2i + 1 (centres j, j + L and o, o + L), joined: lane_sum's first round
-    const int j = 2 * i, jj = j + L, o = j + 1, oo = o + L;
-    auto put = [&](int k, T v, T vv, T u, T uu) { part[k * L / 2 + i] = (v + vv) + (u + uu); };
+    // lanes 2i and 2i + 1 (centres j, j + L and o, o + L; a half: j and o), joined: lane_sum's first round
+    const int j = 2 * i, jj = FULL ? j + L : j, o = j + 1, oo = FULL ? o + L : o;
+    auto put = [&](int k, T v, T vv, T u, T uu) { part[k * L / 2 + i] = FULL ? (v + vv) + (u + uu) : v + u; };
     auto terms = [&](int base, T v, T vv, T u, T uu) {
       const T a = v * Da[j], b = v * Db[j], c = v * Dc[j];
-      const T aa = vv * Da[jj], bb = vv * Db[jj], cc = vv * Dc[jj];
+      const T aa = FULL ? vv * Da[jj] : T(0), bb = FULL ? vv * Db[jj] : T(0), cc = FULL ? vv * Dc[jj] : T(0);
       const T e = u * Da[o], f = u * Db[o], g = u * Dc[o];
-      const T ee = uu * Da[oo], ff = uu * Db[oo], gg = uu * Dc[oo];
+      const T ee = FULL ? uu * Da[oo] : T(0), ff = FULL ? uu * Db[oo] : T(0), gg = FULL ? uu * Dc[oo] : T(0);
       put(base, v, vv, u, uu), put(base + 1, a, aa, e, ee), put(base + 2, b, bb, f, ff);
       put(base + 3, c, cc, g, gg);
       if (H) {
@@ -298,8 +337,8 @@ static inline void loo_block(const T* __restrict__ lb, const T* __restrict__ Da,
         put(base + 9, c * Dc[j], cc * Dc[jj], g * Dc[o], gg * Dc[oo]);
       }
     };
-    const T w = weight<T>(lb[j] - mm), ww = weight<T>(lb[jj] - mm);
-    const T x = weight<T>(lb[o] - mm), xx = weight<T>(lb[oo] - mm);
+    const T w = weight<T>(lb[j] - mm), ww = FULL ? weight<T>(lb[jj] - mm) : T(0);
+    const T x = weight<T>(lb[o] - mm), xx = FULL ? weight<T>(lb[oo] - mm) : T(0);
     terms(0, w, ww, x, xx);
     if (NU > 1) terms(KU, w * (ya[j] - sa), ww * (ya[jj] - sa), x * (ya[o] - sa), xx * (ya[oo] - sa));
     if (NU > 2) terms(2 * KU, w * (yb[j] - sb), ww * (yb[jj] - sb), x * (yb[o] - sb), xx * (yb[oo] - sb));
@@ -413,7 +452,7 @@ void predict_impl(int64_t E, int64_t B, int64_t N, int64_t P, const T* q, const 
   const bool with_jac = dq != nullptr;
   const int64_t qblocks = (B + QB - 1) / QB;
   const int64_t nbmax = (N + NB - 1) / NB, ngmax = (nbmax + GB - 1) / GB;
-  const std::vector<float> boxes = block_boxes(E, N, xt, len, nbmax);
+  const std::vector<float> boxes = block_boxes(E, N, xt, len, nbmax, nullptr);
   const std::vector<float> gboxes = group_boxes(E, boxes, len, nbmax, ngmax);
   std::vector<int64_t> counts(stats != nullptr ? static_cast<size_t>(E * qblocks * NSTATS) : 0, 0);
   run_tasks(E * qblocks, nthreads, [&](int64_t task) {
@@ -569,7 +608,8 @@ void loo_impl(int64_t E, int64_t M, int64_t N, int64_t P, const int64_t* qidx, c
   const int64_t qblocks = (M + QB - 1) / QB;
   std::vector<double> part(sums != nullptr ? static_cast<size_t>(E * qblocks * P * 10) : 0, 0.0);
   const int64_t nbmax = (N + NB - 1) / NB, ngmax = (nbmax + GB - 1) / GB;
-  const std::vector<float> boxes = block_boxes(E, N, xt, len, nbmax);
+  std::vector<float> hboxes;
+  const std::vector<float> boxes = block_boxes(E, N, xt, len, nbmax, &hboxes);
   const std::vector<float> gboxes = group_boxes(E, boxes, len, nbmax, ngmax);
   std::vector<int64_t> counts(stats != nullptr ? static_cast<size_t>(E * qblocks * NSTATS) : 0, 0);
   const bool want_h = hess != nullptr || sums != nullptr;
@@ -577,13 +617,14 @@ void loo_impl(int64_t E, int64_t M, int64_t N, int64_t P, const int64_t* qidx, c
     const int64_t e = task / qblocks, r0 = (task % qblocks) * QB, nq = std::min(QB, M - r0);
     const int64_t n = len[e], nblk = (n + NB - 1) / NB, ngrp = (nblk + GB - 1) / GB;
     int64_t* cnt = stats != nullptr ? counts.data() + task * NSTATS : nullptr;
-    std::vector<uint8_t> seen(cnt != nullptr ? static_cast<size_t>(QB * 2 * nblk) : 0, 0);  // visited blocks
+    std::vector<uint8_t> seen(cnt != nullptr ? static_cast<size_t>(QB * 2 * nblk * 2) : 0, 0);  // visited halves
     const T* x0 = xt + e * 3 * N;
     const T* x1 = x0 + N;
     const T* x2 = x1 + N;
     const T* y0 = yt + e * 2 * N;
     const T* se = s + e * P * 3;
     const float* bx = boxes.data() + e * nbmax * 6;
+    const float* hx = hboxes.data() + e * nbmax * 12;
     const float* gx = gboxes.data() + e * ngmax * 6;
     // per (row, p): m; A[0] Σw, A[1+d] ΣwD_d, A[4+k] ΣwD_aD_b, per output o (b = 10 + 10 o):
     // A[b] Σwy, A[b+1+d] ΣwyD_d, A[b+4+k] ΣwyD_aD_b   (y shifted by the query row's y)
@@ -620,7 +661,14 @@ void loo_impl(int64_t E, int64_t M, int64_t N, int64_t P, const int64_t* qidx, c
     };
     auto visit = [&](int64_t i, int64_t p, int64_t self, int64_t k) {
       const int64_t j0 = k * NB, nb = std::min(NB, n - j0);
-      if (cnt != nullptr) cnt[1] += nb, seen[(i * 2 + p) * nblk + k] = 1;
+      const int h = half_test(hx + k * 12, nb, qf[0][i], qf[1][i], qf[2][i], sf[p], m[p][i], tests);
+      if (h == 2) return;
+      const int64_t off = h == 1 ? L : 0, nv = h < 0 ? nb : std::min<int64_t>(L, nb - off);
+      if (cnt != nullptr) {
+        cnt[1] += nv;
+        if (h != 1) seen[((i * 2 + p) * nblk + k) * 2] = 1;
+        if (h != 0) seen[((i * 2 + p) * nblk + k) * 2 + 1] = 1;
+      }
       const T *bx0 = x0 + j0, *bx1 = x1 + j0, *bx2 = x2 + j0;
       const T q0 = x0[self], q1 = x1[self], q2 = x2[self];
       const T* sp = se + p * 3;
@@ -629,8 +677,11 @@ void loo_impl(int64_t E, int64_t M, int64_t N, int64_t P, const int64_t* qidx, c
       const T* yb = P == 1 ? ya + N : ya;
       const T sa = y0[ca * N + self], sb = P == 1 ? y0[N + self] : sa;
       if (nb < NB) pad_block(nb, q0, q1, q2, bx0, bx1, bx2, ya, yb, pad);
-      const T bm = masked_logits<T, true>(bx0, bx1, bx2, nb, self - j0, q0, q1, q2, sp[0], sp[1], sp[2], lb, D[0],
-                                          D[1], D[2]);
+      bx0 += off, bx1 += off, bx2 += off, ya += off, yb += off;
+      const T bm = h < 0 ? masked_logits<T, true>(bx0, bx1, bx2, nb, self - j0, q0, q1, q2, sp[0], sp[1], sp[2], lb,
+                                                  D[0], D[1], D[2])
+                         : masked_logits<T, true, L>(bx0, bx1, bx2, nv, self - j0 - off, q0, q1, q2, sp[0], sp[1],
+                                                     sp[2], lb, D[0], D[1], D[2]);
       if (bm <= static_cast<T>(0.5f * NEG)) return;  // only the masked self row in this block
       T* A = acc[i][p];
       if (bm > m[p][i]) {
@@ -638,12 +689,22 @@ void loo_impl(int64_t E, int64_t M, int64_t N, int64_t P, const int64_t* qidx, c
         m[p][i] = bm;
       }
       const T mm = m[p][i];
-      if (want_h) {
-        if (P == 1) loo_block<T, 3, true>(lb, D[0], D[1], D[2], ya, yb, sa, sb, mm, A);
-        else loo_block<T, 2, true>(lb, D[0], D[1], D[2], ya, yb, sa, sb, mm, A);
+      if (h < 0) {
+        if (want_h) {
+          if (P == 1) loo_block<T, 3, true>(lb, D[0], D[1], D[2], ya, yb, sa, sb, mm, A);
+          else loo_block<T, 2, true>(lb, D[0], D[1], D[2], ya, yb, sa, sb, mm, A);
+        } else {
+          if (P == 1) loo_block<T, 3, false>(lb, D[0], D[1], D[2], ya, yb, sa, sb, mm, A);
+          else loo_block<T, 2, false>(lb, D[0], D[1], D[2], ya, yb, sa, sb, mm, A);
+        }
       } else {
-        if (P == 1) loo_block<T, 3, false>(lb, D[0], D[1], D[2], ya, yb, sa, sb, mm, A);
-        else loo_block<T, 2, false>(lb, D[0], D[1], D[2], ya, yb, sa, sb, mm, A);
+        if (want_h) {
+          if (P == 1) loo_block<T, 3, true, L>(lb, D[0], D[1], D[2], ya, yb, sa, sb, mm, A);
+          else loo_block<T, 2, true, L>(lb, D[0], D[1], D[2], ya, yb, sa, sb, mm, A);
+        } else {
+          if (P == 1) loo_block<T, 3, false, L>(lb, D[0], D[1], D[2], ya, yb, sa, sb, mm, A);
+          else loo_block<T, 2, false, L>(lb, D[0], D[1], D[2], ya, yb, sa, sb, mm, A);
+        }
       }
     };
     // first the row's own block (its box holds the query, so its bound is the best), then the rest
@@ -656,8 +717,10 @@ void loo_impl(int64_t E, int64_t M, int64_t N, int64_t P, const int64_t* qidx, c
           visit(i, p, self, self / NB);
         }
     }
-    tests += walk_blocks(ngrp, nblk, P, nq, gx, bx, ok, nok, ub, m, bounds, [&](int64_t, int64_t i) { return own[i]; },
-                         [&](int64_t i, int64_t p, int64_t k) { visit(i, p, qidx[e * M + r0 + i], k); });
+    const int64_t walked = walk_blocks(ngrp, nblk, P, nq, gx, bx, ok, nok, ub, m, bounds,
+                                       [&](int64_t, int64_t i) { return own[i]; },
+                                       [&](int64_t i, int64_t p, int64_t k) { visit(i, p, qidx[e * M + r0 + i], k); });
+    tests += walked;  // (visit counts its half tests into tests too)
     if (cnt != nullptr) {  // the exact floor: pairs whose final weight is not zero (the self row excluded)
       cnt[3] += tests;
       for (int64_t i = 0; i < nq; ++i) {
@@ -672,9 +735,9 @@ void loo_impl(int64_t E, int64_t M, int64_t N, int64_t P, const int64_t* qidx, c
             const int64_t j0 = k * NB, nb = std::min(NB, n - j0);
             block_logits<T>(x0 + j0, x1 + j0, x2 + j0, nb, x0[self], x1[self], x2[self], sp[0], sp[1], sp[2], lb,
                             nullptr, nullptr, nullptr);
-            int64_t c = 0;
-            for (int64_t j = 0; j < nb; ++j) c += j0 + j != self && !(lb[j] - m[p][i] < static_cast<T>(CUT));
-            cnt[seen[(i * 2 + p) * nblk + k] ? 2 : 4] += c;
+            for (int64_t j = 0; j < nb; ++j)
+              if (j0 + j != self && !(lb[j] - m[p][i] < static_cast<T>(CUT)))
+                cnt[seen[((i * 2 + p) * nblk + k) * 2 + (j >= L)] ? 2 : 4] += 1;
           }
         }
       }
