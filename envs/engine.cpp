@@ -1,6 +1,6 @@
 // The execution engine: a batch of executions of a kernel policy run natively, step after step, until every
 // episode has ended or a chunk of steps is done. Per step and live execution: the positioning features of its
-// odometry (already recorded) -> the Nadaraya-Watson prediction (the kernel library's own aopi_nw_predict,
+// odometry (already recorded) -> the Nadaraya-Watson prediction (the kernel library's own aopi_nw_predict_boxed,
 // called through a pointer with the arguments the Python side passes) + the outputs' mean -> clip ->
 // envs/segway.py segway_step (rate limit, lag, non-minimum-phase response, speed noise, odometry with slip,
 // midpoint unicycle) -> envs/features.py positioning_features -> termination, written into the rollout's
@@ -21,7 +21,7 @@
 namespace {
 
 using predict_t = int (*)(int64_t, int64_t, int64_t, int64_t, const float*, const float*, const float*,
-                          const int64_t*, const float*, float*, int64_t*, int);
+                          const int64_t*, const float*, float*, int64_t*, int, const float*, const float*);
 
 // constants, in the order engine.py packs them (float32, from SegwayConstants)
 enum K {
@@ -171,10 +171,13 @@ int aopi_engine_constants() { return NK; }
 // stepped: their later records are padding that envs.rollout's _assemble overwrites). noise [R, C, 4]: the
 // standard normals of steps t0 .. t0 + C - 1 (slot t - t0). Buffers (time-major, as envs.rollout's):
 // poses [T + 1, R, 2, 3], obs [T + 1, R, 3] (row t holds the state before step t; row t0 must be written),
-// act, vel [T, R, 2], term [T, R]. Scratch: q [B, 3], out [B, 2], idx [B].
+// act, vel [T, R, 2], term [T, R]. Scratch: q [B, 3], out [B, 2], idx [B]. predict is the kernel library's
+// aopi_nw_predict_boxed with the centres' boxes (aopi_nw_boxes: box_stride, gbox_stride floats per experiment),
+// built once for the whole rollout.
 // Returns the steps run (< steps when every execution ended first), or -(t + 1) when a live execution's
 // observation at step t is not finite (the regressor would refuse it).
-int64_t aopi_engine_run(predict_t predict, int64_t E, int64_t B, int64_t N, int64_t P, const float* xt,
+int64_t aopi_engine_run(predict_t predict, const float* boxes, const float* gboxes, int64_t box_stride,
+                        int64_t gbox_stride, int64_t E, int64_t B, int64_t N, int64_t P, const float* xt,
                         const float* yt, const int64_t* len, const float* s, const float* ymean, const float* k,
                         float* ref, float* body, const float* gain, const float* goal, float* still, uint8_t* moved,
                         uint8_t* ended, const float* noise, int64_t C, int64_t t0, int64_t steps, float* poses,
@@ -209,7 +212,8 @@ int64_t aopi_engine_run(predict_t predict, int64_t E, int64_t B, int64_t N, int6
       }
       if (m == 0) continue;
       all_ended = false;
-      predict(1, m, N, P, q, xt + e * 3 * N, yt + e * 2 * N, len + e, s + e * P * 3, out, nullptr, 1);
+      predict(1, m, N, P, q, xt + e * 3 * N, yt + e * 2 * N, len + e, s + e * P * 3, out, nullptr, 1,
+              boxes + e * box_stride, gboxes + e * gbox_stride);
       for (int64_t i = 0; i < m; ++i) {
         const int64_t r = e * B + idx[i];
         float a[2];

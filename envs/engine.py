@@ -4,8 +4,9 @@
 :class:`~aopi_torch.regressors.base.FusedPolicy` regressor exports (a
 :class:`~aopi_torch.regressors.kernel.model.KernelPolicy`) until every episode has ended, and returns the
 TensorDict :func:`~aopi_torch.envs.rollout` returns — the same bits: per step the kernel library's own
-prediction (``aopi_nw_predict``), the clip, :func:`~aopi_torch.envs.segway.segway_step`,
-:func:`~aopi_torch.envs.features.positioning_features` and the termination run in C++ (``engine.cpp``
+prediction (``aopi_nw_predict_boxed``, from the centres' boxes built once per rollout), the clip,
+:func:`~aopi_torch.envs.segway.segway_step`, :func:`~aopi_torch.envs.features.positioning_features` and the
+termination run in C++ (``engine.cpp``
 beside this module, built like the kernel and with its flags), operation for operation; the counter-based
 noise is drawn by :class:`~aopi_torch.helpers.CounterNoise` itself, 32 steps at a time as the torch loop
 draws it, and the record is assembled by the torch loop's own code. ``SegwayEnv`` and ``envs.rollout`` stay
@@ -35,7 +36,7 @@ from tensordict import TensorDict
 from aopi_torch.helpers import CounterNoise
 from aopi_torch.regressors.base import FusedPolicy
 from aopi_torch.regressors.kernel.backends import native
-from aopi_torch.regressors.kernel.layout import check_layout
+from aopi_torch.regressors.kernel.layout import BLOCK, GROUP, check_layout
 from aopi_torch.regressors.kernel.model import KernelPolicy
 
 from .features import positioning_features
@@ -62,7 +63,7 @@ def _load(isa: str) -> ctypes.CDLL | None:
     if lib is None:
         return None
     i64, ptr = ctypes.c_int64, ctypes.c_void_p
-    lib.aopi_engine_run.argtypes = [ptr, i64, i64, i64, i64, *[ptr] * 14, i64, i64, i64, *[ptr] * 8]
+    lib.aopi_engine_run.argtypes = [ptr, ptr, ptr, i64, i64, i64, i64, i64, i64, *[ptr] * 14, i64, i64, i64, *[ptr] * 8]
     lib.aopi_engine_run.restype = i64
     lib.aopi_engine_constants.restype = ctypes.c_int
     lib.aopi_engine_step.argtypes = [ptr, i64, *[ptr] * 13]
@@ -174,10 +175,15 @@ def fused_rollout(
         if impl == "native":
             lib, kernel = library(), native.library()
             assert lib is not None and kernel is not None
-            predict = ctypes.cast(kernel.aopi_nw_predict, ctypes.c_void_p).value
+            predict = ctypes.cast(kernel.aopi_nw_predict_boxed, ctypes.c_void_p).value
+            # the centres' boxes, built once for the whole rollout (the policy does not change during it)
+            nbmax = -(-n_c // BLOCK)
+            ngmax = -(-nbmax // GROUP)
+            boxes, gboxes = torch.empty(e, nbmax, 6), torch.empty(e, ngmax, 6)
+            kernel.aopi_nw_boxes(e, n_c, _ptr(policy.xt), _ptr(policy.lengths), _ptr(boxes), _ptr(gboxes))
             scratch = (torch.empty(b, 3), torch.empty(b, 2), torch.empty(b, dtype=torch.int64))
-            fixed = (predict, e, b, n_c, policy.s.shape[1], *map(_ptr, (policy.xt, policy.yt, policy.lengths,
-                     policy.s, policy.ymean, k, *state_t)))
+            fixed = (predict, _ptr(boxes), _ptr(gboxes), nbmax * 6, ngmax * 6, e, b, n_c, policy.s.shape[1],
+                     *map(_ptr, (policy.xt, policy.yt, policy.lengths, policy.s, policy.ymean, k, *state_t)))
             bufs = tuple(map(_ptr, (*bufs_t, *scratch)))
 
             def run_chunk(chunk: torch.Tensor, t0: int, steps: int) -> int:

@@ -181,14 +181,14 @@ template <class T>
 static std::vector<float> block_boxes(int64_t E, int64_t N, const T* xt, const int64_t* len, int64_t nbmax,
                                       std::vector<float>* halves) {
   std::vector<float> out(static_cast<size_t>(E * nbmax * 6), 0.0f);
-  std::vector<float> none(12);
+  float none[12];
   if (halves != nullptr) halves->assign(static_cast<size_t>(E * nbmax * 12), 0.0f);
   for (int64_t e = 0; e < E; ++e) {
     const int64_t n = len[e];
     for (int64_t k = 0; k * NB < n; ++k) {
       const int64_t j0 = k * NB, j1 = std::min(n, j0 + NB), jm = std::min(j1, j0 + L);
       float* box = out.data() + (e * nbmax + k) * 6;
-      float* hb = halves != nullptr ? halves->data() + (e * nbmax + k) * 12 : none.data();
+      float* hb = halves != nullptr ? halves->data() + (e * nbmax + k) * 12 : none;
       for (int d = 0; d < 3; ++d) {
         const T* xd = xt + (e * 3 + d) * N;
         float lo = static_cast<float>(xd[j0]), hi = lo;
@@ -446,14 +446,21 @@ static inline int64_t walk_blocks(int64_t ngrp, int64_t nblk, int64_t P, int64_t
 // out [E, B, 2], dq [E, B, 2, 3] = d out_o / d q_d and dls [E, B, 2, 3] = d out_o / d log s_d (for
 // P = 2, output o's derivative in its own s[o]). With Δ_d = q_d - x_jd and D_d = Δ_d²:
 // dq = -2 s_d Cov_w(y_o, Δ_d), dls = -s_d Cov_w(y_o, D_d). An experiment with no centres predicts 0.
+// boxes_in / gboxes_in: the experiments' block and group boxes (aopi_nw_boxes) when the caller keeps them, else
+// null (built here)
 template <class T>
 void predict_impl(int64_t E, int64_t B, int64_t N, int64_t P, const T* q, const T* xt, const T* yt,
-                  const int64_t* len, const T* s, T* out, T* dq, T* dls, int64_t* stats, int nthreads) {
+                  const int64_t* len, const T* s, T* out, T* dq, T* dls, int64_t* stats, int nthreads,
+                  const float* boxes_in = nullptr, const float* gboxes_in = nullptr) {
   const bool with_jac = dq != nullptr;
   const int64_t qblocks = (B + QB - 1) / QB;
   const int64_t nbmax = (N + NB - 1) / NB, ngmax = (nbmax + GB - 1) / GB;
-  const std::vector<float> boxes = block_boxes(E, N, xt, len, nbmax, nullptr);
-  const std::vector<float> gboxes = group_boxes(E, boxes, len, nbmax, ngmax);
+  std::vector<float> boxes, gboxes;
+  if (boxes_in == nullptr) {
+    boxes = block_boxes(E, N, xt, len, nbmax, nullptr);
+    gboxes = group_boxes(E, boxes, len, nbmax, ngmax);
+    boxes_in = boxes.data(), gboxes_in = gboxes.data();
+  }
   std::vector<int64_t> counts(stats != nullptr ? static_cast<size_t>(E * qblocks * NSTATS) : 0, 0);
   run_tasks(E * qblocks, nthreads, [&](int64_t task) {
     const int64_t e = task / qblocks, b0 = (task % qblocks) * QB, nq = std::min(QB, B - b0);
@@ -465,8 +472,8 @@ void predict_impl(int64_t E, int64_t B, int64_t N, int64_t P, const T* q, const 
     const T* x2 = x1 + N;
     const T* y0 = yt + e * 2 * N;
     const T* se = s + e * P * 3;
-    const float* bx = boxes.data() + e * nbmax * 6;
-    const float* gx = gboxes.data() + e * ngmax * 6;
+    const float* bx = boxes_in + e * nbmax * 6;
+    const float* gx = gboxes_in + e * ngmax * 6;
     // per (query, p): A[0] Σw, A[1+d] ΣwΔ_d, A[4+d] ΣwD_d; per output (c = 7 + 7 o): A[c] Σwy,
     // A[c+1+d] ΣwyΔ_d, A[c+4+d] ΣwyD_d
     T m[2][QB], acc[QB][2][21];
@@ -867,6 +874,25 @@ int aopi_kd_order(int64_t E, int64_t N, const double* x, const int64_t* len, con
 int aopi_nw_predict(int64_t E, int64_t B, int64_t N, int64_t P, const float* q, const float* xt, const float* yt,
                     const int64_t* len, const float* s, float* out, int64_t* stats, int nthreads) {
   predict_impl<float>(E, B, N, P, q, xt, yt, len, s, out, nullptr, nullptr, stats, nthreads);
+  return 0;
+}
+
+// The block and group boxes of the prediction pass, for a caller that predicts from the same centres many times
+// (the execution engine): boxes [E, ceil(N / NB), 6] and gboxes [E, ceil(ceil(N / NB) / GB), 6], float32.
+int aopi_nw_boxes(int64_t E, int64_t N, const float* xt, const int64_t* len, float* boxes, float* gboxes) {
+  const int64_t nbmax = (N + NB - 1) / NB, ngmax = (nbmax + GB - 1) / GB;
+  const std::vector<float> b = block_boxes(E, N, xt, len, nbmax, nullptr);
+  const std::vector<float> g = group_boxes(E, b, len, nbmax, ngmax);
+  std::copy(b.begin(), b.end(), boxes);
+  std::copy(g.begin(), g.end(), gboxes);
+  return 0;
+}
+
+// aopi_nw_predict from boxes aopi_nw_boxes gave for these centres: the same bits, without rebuilding them
+int aopi_nw_predict_boxed(int64_t E, int64_t B, int64_t N, int64_t P, const float* q, const float* xt,
+                          const float* yt, const int64_t* len, const float* s, float* out, int64_t* stats,
+                          int nthreads, const float* boxes, const float* gboxes) {
+  predict_impl<float>(E, B, N, P, q, xt, yt, len, s, out, nullptr, nullptr, stats, nthreads, boxes, gboxes);
   return 0;
 }
 

@@ -174,7 +174,8 @@ def isa_supported(isa: str) -> bool:
 
 
 _SYMBOLS = ("aopi_nw_predict", "aopi_nw_predict_f64", "aopi_nw_loo_hess_f32", "aopi_nw_loo_hess_f64",
-            "aopi_nw_predict_jac_f32", "aopi_nw_predict_jac_f64", "aopi_nw_block", "aopi_kd_order")
+            "aopi_nw_predict_jac_f32", "aopi_nw_predict_jac_f64", "aopi_nw_block", "aopi_kd_order", "aopi_nw_boxes",
+            "aopi_nw_predict_boxed")
 
 
 def _load_verified(path: Path, isa: str, source: Path = SOURCE_PATH,
@@ -231,6 +232,9 @@ def load(isa: str) -> ctypes.CDLL | None:
         fn.argtypes = [i64, i64, i64, i64, ptr, ptr, ptr, ptr, ptr, ptr, ptr, ptr, ptr, cint]
         fn.restype = cint
     lib.aopi_kd_order.argtypes, lib.aopi_kd_order.restype = [i64, i64, ptr, ptr, ptr, ptr], cint
+    lib.aopi_nw_boxes.argtypes, lib.aopi_nw_boxes.restype = [i64, i64, ptr, ptr, ptr, ptr], cint
+    lib.aopi_nw_predict_boxed.argtypes = [i64, i64, i64, i64, ptr, ptr, ptr, ptr, ptr, ptr, ptr, cint, ptr, ptr]
+    lib.aopi_nw_predict_boxed.restype = cint
     return lib
 
 
