@@ -16,7 +16,9 @@ and the baseline's (in alternating order; ``--baseline``: a commit, unpacked wit
 - this tree's exact-pruning arithmetic floor (unless ``--no-floor``): a second run of the same batch with the
   kernels counting their pairs (the torch execution loop, whose predictions the counters see; the engine gives
   the same bits), the pairs whose weight is not exactly zero, each at the CPU per visited pair the timed run's
-  LOO pass took, and the run's CPU as a multiple of that floor.
+  LOO pass took, and the run's CPU as a multiple of that floor; and the same pairs at the CPU per pair of an
+  unpruned LOO pass timed in the same process (every block whole: the arithmetic alone, without the cost of
+  visiting fewer, shorter runs of blocks that pruning brings).
 
 The protocol is shortened so a run takes minutes (``--runs``: FB's practice runs, the other variants' scaled as
 60 / 59 / 51 and FB-H's demonstration rounds as 23 of 60; ``--test-goals``; ``--eval-every``).
@@ -172,7 +174,36 @@ def child(args: argparse.Namespace) -> None:
     pairs = {k: {"visited": c.visited, "needed": c.needed, "queries": c.queries} for k, c in counted.items()}
     print(json.dumps({"cpu_s": cpu, "phases": dict(timer.seconds), "evaluations": timer.calls["evaluations"],
                       "eval_executions": timer.eval_executions, "loo_kernel_s": kernel["loo_s"], "pairs": pairs,
-                      "final_success": [float(x) for x in result.final["success_rate"]]}))
+                      "final_success": [float(x) for x in result.final["success_rate"]],
+                      "dense_ns_per_pair": None if args.count else dense_ns_per_pair()}))
+
+
+def dense_ns_per_pair() -> float | None:
+    """The LOO pass's CPU per pair where nothing is pruned (float32 with the Hessian, one Σ⁻¹: the fit's pass), on
+    4096 centres and 1024 rows with every weight above the cut: its arithmetic, per-block costs spread over whole
+    blocks. None for a tree whose kernels have no loss_sums."""
+    import torch
+    from aopi_torch.regressors.kernel import backends
+
+    try:
+        from aopi_torch.regressors.kernel.index import spatial_layout
+        from aopi_torch.regressors.kernel.layout import layout_key
+    except ImportError:
+        return None
+    kern = backends.get("auto")
+    if not hasattr(kern, "loss_sums"):
+        return None
+    g = torch.Generator().manual_seed(0)
+    n, m = 4096, 1024
+    x, y = torch.rand(1, n, 3, generator=g), torch.randn(1, n, 2, generator=g)
+    s = torch.full((1, 1, 3), 1e-3)  # every logit above -0.003: no pair is pruned
+    lay = spatial_layout(x, y, torch.tensor([n]), layout_key(s))
+    sq = lay.rank.gather(1, torch.arange(m)[None])
+    kern.loss_sums(sq, lay.xt, lay.yt, torch.tensor([n]), s)
+    reps, t = 5, time.process_time()
+    for _ in range(reps):
+        kern.loss_sums(sq, lay.xt, lay.yt, torch.tensor([n]), s)
+    return (time.process_time() - t) / (reps * m * (n - 1)) * 1e9
 
 
 def config_for(n: int, args: argparse.Namespace) -> dict[str, Any]:
@@ -207,8 +238,10 @@ def floor(timed: dict[str, Any], counted: dict[str, Any]) -> dict[str, float]:
     per_pair = timed["loo_kernel_s"] / p["loo"]["visited"]
     needed = p["loo"]["needed"] + p["predict"]["needed"]
     over = lambda k: p[k]["visited"] / p[k]["needed"] if p[k]["needed"] else float("nan")  # noqa: E731
+    dense = timed.get("dense_ns_per_pair")
     return {"floor_s": needed * per_pair, "ns_per_pair": per_pair * 1e9, "loo_over": over("loo"),
-            "predict_over": over("predict")}
+            "predict_over": over("predict"), "dense_floor_s": None if dense is None else needed * dense * 1e-9,
+            "dense_ns": dense}
 
 
 def baseline_tree(args: argparse.Namespace, tmp: str) -> str:
@@ -275,6 +308,10 @@ def main(argv: list[str] | None = None) -> None:
                       f"{f['ns_per_pair']:.1f} ns per visited pair); the run is {ours['cpu_s'] / f['floor_s']:.1f}x its "
                       f"floor; visited / needed pairs: LOO {f['loo_over']:.2f}, prediction {f['predict_over']:.2f}; "
                       f"LOO pass {ours['loo_kernel_s']:.1f} s", flush=True)
+                if f["dense_floor_s"]:
+                    print(f"    at the unpruned LOO pass's {f['dense_ns']:.1f} ns per pair (its arithmetic, no per-visit "
+                          f"cost): floor {f['dense_floor_s']:.1f} CPU s, the run is {ours['cpu_s'] / f['dense_floor_s']:.1f}x "
+                          f"it", flush=True)
     print()
     head = f"{'phase (CPU s)':<22}" + "".join(f"{f'{n} exp':>10}" + ("" if t is None else f"{'base':>9}{'ratio':>7}")
                                               for n, _, _, t in rows)
