@@ -239,6 +239,7 @@ def _wait_for_round(ck: Path, proc: subprocess.Popen, k: int, timeout: float = 2
     raise AssertionError("no checkpoint in time")
 
 
+@pytest.mark.slow  # a run killed and resumed in a second process: ~10 s (CI runs it)
 def test_resume_from_another_folder_after_kill_9_leaves_that_folders_advice_log(tmp_path, capsys, monkeypatch):
     a, b = tmp_path / "project-a", tmp_path / "project-b"
     a.mkdir()

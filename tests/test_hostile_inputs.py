@@ -187,7 +187,8 @@ def test_a_saved_policy_evaluates(trained, capsys):
 
 
 # ------------------------------------------------------------------- a full disk while writing
-@pytest.mark.parametrize("limit", [200, 4000])
+# a full disk after 4000 bytes (~12 s) is slow and run by CI; after 200 bytes stays in the default run
+@pytest.mark.parametrize("limit", [200, pytest.param(4000, marks=pytest.mark.slow)])
 def test_train_out_over_an_earlier_policy_with_the_disk_full_keeps_it(trained, tmp_path, limit):
     # a memory-mapped write would die of a bus error: every write fails cleanly and the old folder is whole
     d = _copy(trained / "policy", tmp_path / "policy")

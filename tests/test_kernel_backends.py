@@ -149,7 +149,8 @@ def _same_optimum(seeds: tuple[int, ...], per_output: bool, names: tuple[str, ..
             assert mse == pytest.approx(mse_ref, rel=1e-5), (seed, backend)
 
 
-@pytest.mark.parametrize("per_output", [False, True])
+# one Σ⁻¹ per output (~10 s) is slow and run by CI; one shared Σ⁻¹ stays in the default run
+@pytest.mark.parametrize("per_output", [False, pytest.param(True, marks=pytest.mark.slow)])
 def test_compiled_backends_fit_the_same_optimum_on_demonstrations(per_output: bool) -> None:
     _same_optimum((0, 4), per_output, ("native", "numba"))
 

@@ -177,6 +177,7 @@ sys.exit(main(sys.argv[1:]))
 """
 
 
+@pytest.mark.slow  # a train run with TensorBoard: ~11 s (CI runs it)
 def test_a_tensorboard_writer_thread_that_fails_is_one_warning_line_and_the_policy_is_saved(tmp_path):
     # a child process: the real stderr, and Python's own thread excepthook (pytest replaces it in-process)
     argv = ["train", "--variant", "fb", "--practice-runs", "1", "--out", tmp_path / "pol",

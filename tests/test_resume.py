@@ -72,8 +72,10 @@ def _kill_and_resume(cfg, tmp_path, k, *, every=1, teacher=None, log=None):
 @pytest.mark.parametrize(
     ("regressor", "variants", "runs", "k", "every"),
     [
-        ("knn", ["base", "fb", "m_demo"], {"fb": 4, "m_demo": 3}, 2, 1),
-        ("knn", ["fb_h"], {"fb_h": 4}, 1, 1),  # resumed before fb_h's switch, crosses it after the resume
+        # the knn cases (~28 s) are slow and run by CI; the kernel cases stay in the default run
+        pytest.param("knn", ["base", "fb", "m_demo"], {"fb": 4, "m_demo": 3}, 2, 1, marks=pytest.mark.slow),
+        # resumed before fb_h's switch, crosses it after the resume
+        pytest.param("knn", ["fb_h"], {"fb_h": 4}, 1, 1, marks=pytest.mark.slow),
         ("kernel", ["fb", "fb_h"], {"fb": 4, "fb_h": 4}, 3, 2),  # round 3 is redone from round 2's checkpoint
         ("kernel", ["base", "m_demo"], {"m_demo": 2}, 0, 1),  # killed right after the demonstrations
     ],
@@ -85,6 +87,7 @@ def test_killed_and_resumed_run_equals_uninterrupted(tmp_path, regressor, varian
     assert_same(_kill_and_resume(cfg, tmp_path, k, every=every), full)
 
 
+@pytest.mark.slow  # two runs of two variants evaluated every round: ~15 s (CI runs it)
 def test_resume_with_plateau_patience(tmp_path):
     cfg = TrainConfig(seeds=[0, 1], variants=["fb", "m_demo"], practice_runs={"fb": 6, "m_demo": 6},
                       plateau_patience=1, **{**SMALL, "eval_every": 1})
@@ -94,6 +97,7 @@ def test_resume_with_plateau_patience(tmp_path):
     assert_same(_kill_and_resume(cfg, tmp_path, k), full)
 
 
+@pytest.mark.slow  # four runs: ~17 s (CI runs it)
 def test_resume_restores_the_advice_log_and_recorded_teacher(tmp_path):
     cfg = TrainConfig(seeds=[0], variants=["fb"], practice_runs={"fb": 3}, **SMALL)
     seed = mix_seeds(cfg.seeds, salt=2)
