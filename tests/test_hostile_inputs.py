@@ -493,6 +493,7 @@ def test_a_log_whose_last_line_was_cut_by_a_crash_is_read_with_a_warning(trained
 
 
 # ------------------------------------------------------------------------ --resume without LATEST
+@pytest.mark.slow  # a run, its LATEST removed, resumed: ~8 s (CI runs it)
 def test_resume_without_latest_recovers_the_latest_complete_round(tmp_path, capsys):
     ck = tmp_path / "ck"
     args = ["reproduce", "--seeds", "1", "--variants", "fb", "--practice-runs", "fb=3", "--checkpoint", ck,

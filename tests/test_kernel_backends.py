@@ -78,7 +78,8 @@ def test_gradcheck_predict_and_loo_mse_on_the_default_backend(per_output: bool) 
     torch.testing.assert_close(reg.loo_mse(obs.double(), act.double()), loo(log_s)[0].detach())
 
 
-@pytest.mark.parametrize("per_output", [False, True])
+# one Σ⁻¹ per output (~7 s) is slow and run by CI; one shared Σ⁻¹ stays in the default run
+@pytest.mark.parametrize("per_output", [False, pytest.param(True, marks=pytest.mark.slow)])
 def test_float32_gradients_match_the_float64_torch_path(per_output: bool) -> None:
     obs, act = _data(300, seed=32)
     q = _data(20, seed=33)[0]

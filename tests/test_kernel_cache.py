@@ -130,6 +130,7 @@ def _numba_fit(env: dict[str, str]) -> tuple[str, list[str], subprocess.Complete
     return proc.stdout.split("BITS ")[1].split()[0], where, proc
 
 
+@pytest.mark.slow  # fresh numba compiles in child processes: ~11 s (CI runs it)
 def test_a_numba_cache_with_damaged_index_and_data_files_still_fits_the_same_bits(tmp_path):
     env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"}
     env["AOPI_TORCH_NATIVE"] = "0"

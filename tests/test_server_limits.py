@@ -322,6 +322,7 @@ srv.stop()
 """
 
 
+@pytest.mark.slow  # hundreds of idle connections to a live session: ~9 s (CI runs it)
 def test_idle_connections_past_the_fd_limit_leave_descriptors_for_a_checkpoint_and_the_page(tmp_path):
     import os
     import resource

@@ -18,6 +18,7 @@ def _rows(result, variant, seed):
     return {k: result.dataset.data[k][e, :n] for k in ("observation", "action", "source", "run", "operator")}
 
 
+@pytest.mark.slow  # a protocol run alone and in a batch of three: ~11 s (CI runs it)
 def test_a_seed_alone_equals_the_same_seed_in_a_bigger_batch():
     # knn: every number of seed 3 is the same alone and beside other seeds, whatever the variants' order
     runs = {"fb": 3, "fb_h": 3, "m_demo": 2}

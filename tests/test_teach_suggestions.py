@@ -31,6 +31,7 @@ def _digest(folder: Path) -> dict[str, str]:
             for p in sorted(folder.rglob("*")) if p.is_file()}
 
 
+@pytest.mark.slow  # two teach processes: ~13 s (CI runs it)
 def test_a_busy_port_suggests_a_free_one_that_serves(tmp_path):
     with socket.socket() as busy:
         busy.bind(("127.0.0.1", 0))

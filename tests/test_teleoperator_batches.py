@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import hashlib
 
+import pytest
 import torch
 
 from aopi_torch import TrainConfig, Trainer
@@ -81,6 +82,7 @@ class _RunByRun:
         self.inner.set_rng_state(state)  # type: ignore[attr-defined]
 
 
+@pytest.mark.slow  # two M-Demo runs: ~12 s (CI runs it)
 def test_demonstrations_given_ahead_build_the_datasets_of_demonstrations_given_run_by_run() -> None:
     cfg = TrainConfig(seeds=[0, 1], variants=["m_demo", "fb_h"], practice_runs={"m_demo": 5, "fb_h": 4},
                       fb_h_demo_runs=3, num_demos=2, num_test_goals=2, eval_every=100, regressor="knn")
